@@ -1,0 +1,24 @@
+"""Correlation and 3-D projection ops of raft_msf.
+
+Every op runs the C++ CPU kernels for CPU tensors and the pure-torch reference
+(:mod:`raft_msf.ops.reference`) otherwise; see :mod:`raft_msf.ops._dispatch` for the switch.
+"""
+
+from ._dispatch import reference_mode, set_reference_mode, use_reference
+from .correlation import AlternateCorrBlock, CorrBlock, corr_lookup, corr_lookup_alt, corr_pyramid
+from .warping import bilinear_sample, forward_splat, project_scene_flow, warp_by_scene_flow
+
+__all__ = [
+    "AlternateCorrBlock",
+    "CorrBlock",
+    "bilinear_sample",
+    "corr_lookup",
+    "corr_lookup_alt",
+    "corr_pyramid",
+    "forward_splat",
+    "project_scene_flow",
+    "reference_mode",
+    "set_reference_mode",
+    "use_reference",
+    "warp_by_scene_flow",
+]

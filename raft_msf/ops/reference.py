@@ -1,0 +1,257 @@
+"""Pure-PyTorch reference implementations of every raft_msf op.
+
+These functions are the written semantics of the ops, the oracle of the tests and the path
+taken for non-CPU tensors (or everywhere with ``RAFT_MSF_REFERENCE=1``). They follow RAFT
+(princeton-vl/RAFT core/corr.py) on purpose:
+
+* the volume is scaled by ``1/sqrt(C)`` unless a scale is given (RAFT-3D uses 1/16);
+* levels are 2x2 average pools of the volume over the target dims, floor on odd sizes;
+* sampling is bilinear with align_corners=True pixel semantics (pixel centres at integer
+  coordinates, x first) and zeros outside the map;
+* the lookup output is level-major and, inside a level, the x-offset varies slowest and the
+  y-offset fastest (RAFT's meshgrid(dy, dx) quirk, RAFT #192), so RAFT weights keep working.
+
+Sampling is written in pixel units instead of RAFT's normalise/grid_sample round trip, so a
+level of size 1 gives finite values (RAFT divides by W - 1 = 0 there) and NaN or infinite
+coordinates sample zeros.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import List, Optional, Tuple
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+__all__ = [
+    "bilinear_sample",
+    "corr_pyramid",
+    "corr_lookup",
+    "corr_lookup_alt",
+    "project_scene_flow",
+    "warp_by_scene_flow",
+    "forward_splat",
+]
+
+# Coordinates are clamped to this margin outside the map before the integer cast: any tap
+# further out has zero weight anyway, and the clamp keeps huge values from overflowing int64.
+_OUTSIDE_MARGIN = 2.0
+
+
+def _sample_flat(flat: Tensor, height: int, width: int, x: Tensor, y: Tensor) -> Tensor:
+    """Bilinear zero-padded sampling of ``flat`` (N, C, H*W) at pixel points x, y (N, P) -> (N, C, P)."""
+    n, c, _ = flat.shape
+    finite = torch.isfinite(x) & torch.isfinite(y)
+    x = torch.where(finite, x, torch.full_like(x, -_OUTSIDE_MARGIN)).clamp(-_OUTSIDE_MARGIN, width + _OUTSIDE_MARGIN)
+    y = torch.where(finite, y, torch.full_like(y, -_OUTSIDE_MARGIN)).clamp(-_OUTSIDE_MARGIN, height + _OUTSIDE_MARGIN)
+    x0 = torch.floor(x)
+    y0 = torch.floor(y)
+    wx1 = x - x0
+    wy1 = y - y0
+    out = flat.new_zeros(n, c, x.shape[1])
+    for dx, wx in ((0, 1 - wx1), (1, wx1)):
+        for dy, wy in ((0, 1 - wy1), (1, wy1)):
+            xi = x0 + dx
+            yi = y0 + dy
+            inside = (xi >= 0) & (xi <= width - 1) & (yi >= 0) & (yi <= height - 1)
+            index = (yi.clamp(0, height - 1) * width + xi.clamp(0, width - 1)).long()
+            taps = flat.gather(2, index.unsqueeze(1).expand(n, c, index.shape[1]))
+            out = out + taps * (wx * wy * inside).unsqueeze(1)
+    return out
+
+
+def bilinear_sample(image: Tensor, coords: Tensor) -> Tuple[Tensor, Tensor]:
+    """Sample ``image`` at pixel coordinates with zero padding.
+
+    Args:
+        image: (B, C, H, W) map to sample.
+        coords: (B, 2, Ho, Wo) sample points in pixels of ``image``, x (column) first.
+
+    Returns:
+        samples (B, C, Ho, Wo): bilinear, align_corners=True pixel semantics, zero outside;
+        mask (B, 1, Ho, Wo): 1 where the point is finite and inside [0, W-1] x [0, H-1]
+        (all four taps inside), else 0; same dtype as ``image``, no gradient.
+    """
+    b, c, h, w = image.shape
+    ho, wo = coords.shape[-2:]
+    x = coords[:, 0].reshape(b, ho * wo)
+    y = coords[:, 1].reshape(b, ho * wo)
+    samples = _sample_flat(image.reshape(b, c, h * w), h, w, x, y).view(b, c, ho, wo)
+    with torch.no_grad():
+        mask = torch.isfinite(x) & torch.isfinite(y) & (x >= 0) & (x <= w - 1) & (y >= 0) & (y <= h - 1)
+    return samples, mask.view(b, 1, ho, wo).to(image.dtype)
+
+
+def corr_pyramid(fmap1: Tensor, fmap2: Tensor, num_levels: int = 4, scale: Optional[float] = None) -> List[Tensor]:
+    """All-pairs correlation volume and its pooled levels.
+
+    Args:
+        fmap1: (B, C, H1, W1) source features.
+        fmap2: (B, C, H2, W2) target features.
+        num_levels: number of levels L (>= 1).
+        scale: factor applied to the dot products; ``None`` means 1/sqrt(C).
+
+    Returns:
+        L tensors, level l of shape (B*H1*W1, H2 >> l, W2 >> l): the volume
+        corr[b, i, j] = scale * <fmap1[b, :, i], fmap2[b, :, j]> (i a source pixel in row-major
+        order), average-pooled 2x2 (floor) over the target dims l times.
+    """
+    b, c, h1, w1 = fmap1.shape
+    h2, w2 = fmap2.shape[-2:]
+    if scale is None:
+        scale = 1.0 / math.sqrt(c)
+    corr = torch.matmul(fmap1.reshape(b, c, h1 * w1).transpose(1, 2), fmap2.reshape(b, c, h2 * w2)) * scale
+    corr = corr.reshape(b * h1 * w1, 1, h2, w2)
+    levels = [corr]
+    for _ in range(1, num_levels):
+        corr = F.avg_pool2d(corr, 2, stride=2)
+        levels.append(corr)
+    return [level.squeeze(1) for level in levels]
+
+
+def _window_offsets(radius: int, like: Tensor) -> Tuple[Tensor, Tensor]:
+    """Offsets (K*K,) of the lookup window in RAFT's order: x-offset slowest, y-offset fastest."""
+    k = 2 * radius + 1
+    d = torch.arange(-radius, radius + 1, dtype=like.dtype, device=like.device)
+    offset_x = d.view(k, 1).expand(k, k).reshape(-1)
+    offset_y = d.view(1, k).expand(k, k).reshape(-1)
+    return offset_x, offset_y
+
+
+def corr_lookup(pyramid: List[Tensor], coords: Tensor, radius: int) -> Tensor:
+    """Radius-r bilinear lookup in every level of a correlation pyramid.
+
+    Args:
+        pyramid: L tensors (B*H1*W1, H2 >> l, W2 >> l) from :func:`corr_pyramid`.
+        coords: (B, 2, H1, W1) lookup centres in level-0 pixels of the target grid, x first.
+        radius: r >= 0; the window is K x K with K = 2r + 1.
+
+    Returns:
+        (B, L*K*K, H1, W1). Channel l*K*K + a*K + b holds level l sampled at
+        (x / 2^l + a - r, y / 2^l + b - r): level-major, x-offset a slowest, y-offset b fastest.
+    """
+    b, _, h1, w1 = coords.shape
+    n = b * h1 * w1
+    offset_x, offset_y = _window_offsets(radius, coords)
+    centre_x = coords[:, 0].reshape(n, 1)
+    centre_y = coords[:, 1].reshape(n, 1)
+    out = []
+    for level, corr in enumerate(pyramid):
+        h2, w2 = corr.shape[-2:]
+        x = centre_x / 2**level + offset_x
+        y = centre_y / 2**level + offset_y
+        sampled = _sample_flat(corr.reshape(n, 1, h2 * w2), h2, w2, x, y)
+        out.append(sampled.view(b, h1, w1, -1))
+    return torch.cat(out, dim=-1).permute(0, 3, 1, 2).contiguous()
+
+
+def corr_lookup_alt(
+    fmap1: Tensor, fmap2: Tensor, coords: Tensor, num_levels: int = 4, radius: int = 4, scale: Optional[float] = None
+) -> Tensor:
+    """The on-the-fly lookup: by definition equal to ``corr_lookup(corr_pyramid(...), coords, radius)``.
+
+    Correlation is linear in fmap2, so pooling the volume over the target dims equals
+    correlating with the average-pooled fmap2; the kernel uses that, the reference does not.
+    """
+    return corr_lookup(corr_pyramid(fmap1, fmap2, num_levels, scale), coords, radius)
+
+
+def _pixel_grid(b: int, h: int, w: int, like: Tensor) -> Tensor:
+    ys, xs = torch.meshgrid(
+        torch.arange(h, dtype=like.dtype, device=like.device),
+        torch.arange(w, dtype=like.dtype, device=like.device),
+        indexing="ij",
+    )
+    return torch.stack([xs, ys, torch.ones_like(xs)], dim=0).reshape(1, 3, h * w).expand(b, 3, h * w)
+
+
+def project_scene_flow(
+    disp: Tensor,
+    sf: Tensor,
+    K: Tensor,
+    baseline: float = 0.54,
+    min_depth: float = 1e-3,
+    max_depth: float = 80.0,
+) -> Tuple[Tensor, Tensor]:
+    """Where each pixel goes under scene flow: p' = pi(K (Z(d) K^-1 p~ + s)).
+
+    Args:
+        disp: (B, 1, H, W) disparity as a fraction of the image width W.
+        sf: (B, 3, H, W) scene flow in metres, camera frame of the source image.
+        K: (B, 3, 3) intrinsics of this H x W grid.
+        baseline: stereo baseline b in metres (KITTI: 0.54).
+        min_depth, max_depth: depth Z = f_x b / (d W) is clamped to this range (metres).
+
+    Returns:
+        coords (B, 2, H, W): p' in pixels, x first (the lookup coordinates);
+        flow (B, 2, H, W): the induced optical flow p' - p.
+        The projection divides by max(z', min_depth), so points that end behind the camera
+        project far away (finite) instead of to inf/NaN.
+    """
+    b, _, h, w = disp.shape
+    fx = K[:, 0, 0].view(b, 1, 1)
+    depth = (fx * baseline / (disp.reshape(b, 1, h * w) * w + 1e-8)).clamp(min_depth, max_depth)
+    pixels = _pixel_grid(b, h, w, disp)
+    points = depth * torch.linalg.solve(K, pixels) + sf.reshape(b, 3, h * w)
+    projected = torch.bmm(K, points)
+    coords = projected[:, :2] / projected[:, 2:3].clamp(min=min_depth)
+    coords = coords.view(b, 2, h, w)
+    return coords, coords - pixels[:, :2].reshape(b, 2, h, w)
+
+
+def warp_by_scene_flow(
+    image: Tensor,
+    disp: Tensor,
+    sf: Tensor,
+    K: Tensor,
+    baseline: float = 0.54,
+    min_depth: float = 1e-3,
+    max_depth: float = 80.0,
+) -> Tuple[Tensor, Tensor]:
+    """Sample ``image`` (B, C, H, W), a map of the target frame, at the projected coordinates.
+
+    Returns (warped (B, C, H, W), mask (B, 1, H, W)) as :func:`bilinear_sample` does, at the
+    points of :func:`project_scene_flow` (disp, sf, K and the depth range as there).
+    """
+    coords, _ = project_scene_flow(disp, sf, K, baseline, min_depth, max_depth)
+    return bilinear_sample(image, coords)
+
+
+def forward_splat(flow: Tensor, values: Optional[Tensor] = None) -> Tensor:
+    """Bilinear forward splatting: every source pixel p adds values[p] to the 4 pixels around p + flow[p].
+
+    Args:
+        flow: (B, 2, H, W) displacement in pixels, x first.
+        values: (B, C, H, W) what to splat; ``None`` splats ones (C = 1), the occlusion use.
+
+    Returns:
+        (B, C, H, W) sums of the bilinear contributions. Targets outside the map and
+        non-finite flow vectors are dropped.
+    """
+    b, _, h, w = flow.shape
+    if values is None:
+        values = flow.new_ones(b, 1, h, w)
+    c = values.shape[1]
+    pixels = _pixel_grid(b, h, w, flow)[:, :2]
+    target = pixels + flow.reshape(b, 2, h * w)
+    x, y = target[:, 0], target[:, 1]
+    finite = torch.isfinite(x) & torch.isfinite(y)
+    x = torch.where(finite, x, torch.full_like(x, -_OUTSIDE_MARGIN)).clamp(-_OUTSIDE_MARGIN, w + _OUTSIDE_MARGIN)
+    y = torch.where(finite, y, torch.full_like(y, -_OUTSIDE_MARGIN)).clamp(-_OUTSIDE_MARGIN, h + _OUTSIDE_MARGIN)
+    x0 = torch.floor(x)
+    y0 = torch.floor(y)
+    wx1 = x - x0
+    wy1 = y - y0
+    flat_values = values.reshape(b, c, h * w)
+    out = values.new_zeros(b, c, h * w)
+    for dx, wx in ((0, 1 - wx1), (1, wx1)):
+        for dy, wy in ((0, 1 - wy1), (1, wy1)):
+            xi = x0 + dx
+            yi = y0 + dy
+            inside = (xi >= 0) & (xi <= w - 1) & (yi >= 0) & (yi <= h - 1)
+            index = (yi.clamp(0, h - 1) * w + xi.clamp(0, w - 1)).long()
+            contribution = flat_values * (wx * wy * inside).unsqueeze(1)
+            out = out.scatter_add(2, index.unsqueeze(1).expand(b, c, h * w), contribution)
+    return out.view(b, c, h, w)
