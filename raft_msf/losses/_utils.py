@@ -1,0 +1,53 @@
+"""Argument checks and the masked mean shared by the loss terms."""
+
+from __future__ import annotations
+
+from typing import Optional
+
+import torch
+from torch import Tensor
+
+__all__ = ["check_map", "check_same_shape", "check_mask", "masked_mean"]
+
+
+def check_map(tensor: Tensor, name: str, channels: Optional[int] = None) -> None:
+    """Raise ValueError unless ``tensor`` is a 4-D (B, C, H, W) tensor (with C == channels if given)."""
+    if not isinstance(tensor, Tensor):
+        raise ValueError(f"{name} must be a torch.Tensor, got {type(tensor).__name__}")
+    if tensor.dim() != 4:
+        expected = f"(B, {channels}, H, W)" if channels is not None else "(B, C, H, W)"
+        raise ValueError(f"{name} must be a 4-D {expected} tensor, got shape {tuple(tensor.shape)}")
+    if channels is not None and tensor.shape[1] != channels:
+        raise ValueError(f"{name} must have {channels} channel(s), got shape {tuple(tensor.shape)}")
+
+
+def check_same_shape(a: Tensor, b: Tensor, name_a: str, name_b: str, dims: str = "all") -> None:
+    """Raise ValueError unless a and b agree in every dim (``dims="all"``) or in B, H, W (``dims="bhw"``)."""
+    if dims == "all":
+        if a.shape != b.shape:
+            raise ValueError(f"{name_a} and {name_b} must have the same shape, got {tuple(a.shape)} and {tuple(b.shape)}")
+    elif (a.shape[0], *a.shape[2:]) != (b.shape[0], *b.shape[2:]):
+        raise ValueError(
+            f"{name_a} and {name_b} must have the same batch size and spatial size (B, ., H, W), "
+            f"got {tuple(a.shape)} and {tuple(b.shape)}"
+        )
+
+
+def check_mask(mask: Tensor, like: Tensor, name: str) -> None:
+    """Raise ValueError unless ``mask`` is a bool (B, 1, H, W) tensor matching ``like``'s B, H, W."""
+    check_map(mask, name, channels=1)
+    if mask.dtype != torch.bool:
+        raise ValueError(f"{name} must be a bool tensor, got {mask.dtype}")
+    check_same_shape(mask, like, name, "the map it masks", dims="bhw")
+
+
+def masked_mean(values: Tensor, mask: Tensor) -> Tensor:
+    """Mean of ``values`` (B, 1, H, W) over the pixels where ``mask`` (B, 1, H, W, bool) is True.
+
+    Pooled over the whole batch (Self-Mono-SF's ``values[mask].mean()``). Unselected pixels
+    take no part, not even in the gradient, so NaN there cannot leak. An empty mask gives 0
+    (Self-Mono-SF gives NaN) so that a degenerate batch cannot poison the step.
+    """
+    selected = torch.where(mask, values, torch.zeros_like(values))
+    count = mask.sum().clamp(min=1).to(values.dtype)  # clamp: empty mask -> 0 / 1
+    return selected.sum() / count

@@ -1,0 +1,146 @@
+"""Scene-flow loss of one prediction, both directions (Self-Mono-SF ``sceneflow_loss``, REFERENCE.md 4.3).
+
+With P1 = Z(d_1) K^-1 p~ (frame t, left), P2 likewise for t+1, p1' = pi(K (P1 + s_f)) and
+p2' = pi(K (P2 + s_b)); samples are bilinear (``ops.bilinear_sample``):
+
+    image       = mean_{O_f} rho(I_1, I_2(p1'))              + mean_{O_b} rho(I_2, I_1(p2'))
+    points      = mean_{O_f} |P1 + s_f - P2(p1')| / (|P1| + eps) + mean_{O_b} |P2 + s_b - P1(p2')| / (|P2| + eps)
+    smoothness  = mean(S_pix(s_f, I_1) / (|P1| + eps))       + mean(S_pix(s_b, I_2) / (|P2| + eps))
+
+O_f = disocclusion(F_b) AND O_disp(t) AND inside(p1'), O_b likewise, with F the induced
+optical flows; each disocclusion mask has its own half-batch fallback before the AND.
+
+Decision, inside(p'): pixels whose projection p' leaves the other image (some bilinear tap
+outside, ``ops.bilinear_sample``'s mask) are left out. Self-Mono-SF instead sets their warped
+image and points to 0 and keeps them wherever the splat mask says visible, which happens along
+the borders (the bilinear splat gives a border pixel more than half a pixel's mass while its
+own projection falls just outside). There the point term |P1 + s_f - 0| / |P1| ~ 1 pulls s_f
+towards -P1 and the image term compares with black; with the exact scene flow of a rendered
+scene those border rows alone gave a point loss of ~0.06 instead of ~0.
+The smoothness mean runs over all pixels and the 3 scene-flow channels. Gradients reach
+d_1, d_2, s_f, s_b through the projection, the samples and the points; masks are detached.
+
+The function returns the three terms unweighted; :class:`raft_msf.losses.SelfSupSceneFlowLoss`
+applies lambda_sf_pnt = 0.2, lambda_sf_sm = 200 (and the optional per-iteration divisor).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple, Optional, Tuple
+
+import torch
+from torch import Tensor
+
+from .. import ops
+from ..geometry import KITTI_BASELINE_M, backproject, check_intrinsics, disp_to_depth
+from ._utils import check_map, check_mask, check_same_shape, masked_mean
+from .occlusion import disocclusion_mask
+from .photometric import DEFAULT_SSIM_WEIGHT, photometric_distance
+from .smoothness import DEFAULT_SMOOTH_BETA, edge_aware_smoothness_map
+
+__all__ = ["POINT_NORM_EPS", "SceneFlowLossTerms", "scene_flow_loss"]
+
+#: Guards the division by the point distance |P| (Self-Mono-SF: pts_norm + 1e-8).
+POINT_NORM_EPS = 1e-8
+
+
+class SceneFlowLossTerms(NamedTuple):
+    """Unweighted terms of the scene-flow loss, both directions summed (0-dim tensors)."""
+
+    image: Tensor
+    points: Tensor
+    smoothness: Tensor
+
+
+def _one_direction(
+    img_src: Tensor,
+    img_tgt: Tensor,
+    points_src: Tensor,
+    points_tgt: Tensor,
+    sf_src: Tensor,
+    coords_src: Tensor,
+    mask_src: Tensor,
+    ssim_weight: float,
+    smooth_beta: float,
+) -> Tuple[Tensor, Tensor, Tensor]:
+    """(image, points, smoothness) of one direction src -> tgt; coords_src = p' (B, 2, H, W)."""
+    # One sampling call for the target image and the target points: same coordinates.
+    samples, inside = ops.bilinear_sample(torch.cat([img_tgt, points_tgt], dim=1), coords_src)
+    img_warp, points_warp = samples[:, : img_tgt.shape[1]], samples[:, img_tgt.shape[1] :]
+    mask_src = mask_src & inside.bool()
+    image = masked_mean(photometric_distance(img_src, img_warp, ssim_weight), mask_src)
+    norm_src = points_src.norm(p=2, dim=1, keepdim=True) + POINT_NORM_EPS
+    point_error = (points_src + sf_src - points_warp).norm(p=2, dim=1, keepdim=True) / norm_src
+    points = masked_mean(point_error, mask_src)
+    smoothness = (edge_aware_smoothness_map(sf_src, img_src, smooth_beta) / norm_src).mean()
+    return image, points, smoothness
+
+
+def scene_flow_loss(
+    img1: Tensor,
+    img2: Tensor,
+    disp1: Tensor,
+    disp2: Tensor,
+    sf_fwd: Tensor,
+    sf_bwd: Tensor,
+    K: Tensor,
+    occ_disp1: Optional[Tensor] = None,
+    occ_disp2: Optional[Tensor] = None,
+    disocclusion: bool = True,
+    ssim_weight: float = DEFAULT_SSIM_WEIGHT,
+    smooth_beta: float = DEFAULT_SMOOTH_BETA,
+    baseline: float = KITTI_BASELINE_M,
+) -> SceneFlowLossTerms:
+    """Image, 3-D point and 3-D smoothness terms of the forward and backward scene flow.
+
+    Args:
+        img1: (B, 3, H, W) left image at t, in [0, 1].
+        img2: (B, 3, H, W) left image at t+1.
+        disp1: (B, 1, H, W) disparity of frame t (fraction of W), from the forward pass.
+        disp2: (B, 1, H, W) disparity of frame t+1, from the backward pass.
+        sf_fwd: (B, 3, H, W) scene flow t -> t+1 in metres, camera frame of t.
+        sf_bwd: (B, 3, H, W) scene flow t+1 -> t in metres, camera frame of t+1.
+        K: (B, 3, 3) intrinsics of this H x W grid (left camera; same for t and t+1).
+        occ_disp1, occ_disp2: (B, 1, H, W) bool stereo masks O_disp of frames t and t+1, ANDed
+            into the temporal masks; ``None`` leaves them out.
+        disocclusion: use the forward-splat disocclusion masks (False: every pixel counts).
+        ssim_weight: alpha of rho.
+        smooth_beta: edge sensitivity of the smoothness weights.
+        baseline: stereo baseline in metres of the disparity -> depth conversion.
+
+    Returns:
+        SceneFlowLossTerms(image, points, smoothness), 0-dim tensors (sums of both directions).
+    """
+    check_map(img1, "img1", channels=3)
+    check_same_shape(img1, img2, "img1", "img2")
+    for name, tensor, channels in (("disp1", disp1, 1), ("disp2", disp2, 1), ("sf_fwd", sf_fwd, 3), ("sf_bwd", sf_bwd, 3)):
+        check_map(tensor, name, channels=channels)
+        check_same_shape(tensor, img1, name, "img1", dims="bhw")
+    check_intrinsics(K)
+    if K.shape[0] != img1.shape[0]:
+        raise ValueError(f"K must have one (3, 3) matrix per batch element ({img1.shape[0]}), got {tuple(K.shape)}")
+    K = K.to(disp1.dtype)
+
+    points1 = backproject(disp_to_depth(disp1, K, baseline), K)
+    points2 = backproject(disp_to_depth(disp2, K, baseline), K)
+
+    coords_fwd, flow_fwd = ops.project_scene_flow(disp1, sf_fwd, K, baseline)
+    coords_bwd, flow_bwd = ops.project_scene_flow(disp2, sf_bwd, K, baseline)
+
+    with torch.no_grad():
+        if disocclusion:
+            mask1 = disocclusion_mask(flow_bwd)  # pixels of t hit from t+1
+            mask2 = disocclusion_mask(flow_fwd)
+        else:
+            mask1 = torch.ones_like(disp1, dtype=torch.bool)
+            mask2 = torch.ones_like(disp2, dtype=torch.bool)
+        if occ_disp1 is not None:
+            check_mask(occ_disp1, img1, "occ_disp1")
+            mask1 = mask1 & occ_disp1
+        if occ_disp2 is not None:
+            check_mask(occ_disp2, img2, "occ_disp2")
+            mask2 = mask2 & occ_disp2
+
+    fwd = _one_direction(img1, img2, points1, points2, sf_fwd, coords_fwd, mask1, ssim_weight, smooth_beta)
+    bwd = _one_direction(img2, img1, points2, points1, sf_bwd, coords_bwd, mask2, ssim_weight, smooth_beta)
+    return SceneFlowLossTerms(*(f + b for f, b in zip(fwd, bwd)))

@@ -1,0 +1,347 @@
+"""The self-supervised RAFT-MSF loss: Self-Mono-SF's terms applied to every GRU iteration.
+
+REFERENCE.md sections 4 and 4.6. For iteration i (0-based) of N, with the full-resolution
+(upsampled) predictions of that iteration:
+
+    L_disp,i = sum_{t in {1, 2}} [ photo_d(t) + lambda_d_sm * S(d_l,t, I_l,t) / div_i ]
+    L_sf,i   = image + lambda_sf_pnt * points + lambda_sf_sm * smoothness_3d / div_i
+    L_D = sum_i gamma^(N-i-1) L_disp,i       L_S = sum_i gamma^(N-i-1) L_sf,i
+    total = L_S * (m / L_S) + L_D * (m / L_D),   m = max(L_D, L_S), magnitudes detached
+
+so ``total`` equals 2m in value while each part's gradient is rescaled to the larger one.
+div_i = 2^i with ``per_iteration_smooth_divisor=True`` (the release, REFERENCE.md 3.6 item 2:
+the per-pyramid-level divisor carried over to iterations, so iteration 10 gets 1/512 of the
+smoothness), 1 by default (the paper's equation). Constants: lambda_d_sm = 0.1,
+lambda_sf_pnt = 0.2, lambda_sf_sm = 200, gamma = 0.8, beta = 10, alpha = 0.85 (Self-Mono-SF
+losses.py, Bayrambai/raft-msf losses.py), all constructor arguments.
+
+Interface for the trainer::
+
+    images = StereoImages(left1=l1, left2=l2, right1=r1, right2=r2)  # each (B, 3, H, W) in [0, 1]
+    passes = run_selfsup_passes(model, images, K_l, K_r)              # K_* (B, 3, 3) for H x W
+    out = loss_fn(images, K_l, *passes)                               # loss_fn = SelfSupSceneFlowLoss(...)
+    out.total.backward(); log {k: v.item() for k, v in out.terms.items()}
+
+``run_selfsup_passes`` runs the four passes of REFERENCE.md 3.5: (L1 -> L2, L2 -> L1) through
+``model.forward_bidirectional`` with autograd, and (flip R1 -> flip R2, flip R2 -> flip R1)
+under ``torch.no_grad`` with the flipped right intrinsics, whose disparities are flipped back:
+they only build the detached stereo occlusion masks, so no gradient flows through them (the
+right-view scene flow is not needed and is dropped). The model's forward outputs need
+``.disp`` (list of (B, 1, H, W), fraction of W) and ``.sf`` (list of (B, 3, H, W), metres), one
+entry per iteration, at the image resolution.
+
+``LossOutput.terms`` (all detached 0-dim tensors, gamma-weighted sums over the iterations, before
+the lambda weights and the balancing, after the divisor): ``total``, ``disp`` (L_D), ``sf`` (L_S),
+``disp_photo``, ``disp_smooth``, ``sf_image``, ``sf_points``, ``sf_smooth``.
+
+Ablations are switches of this one class (REFERENCE.md 11.4 anti-pattern 2): no points term
+(``sf_points_weight=0``), no occlusion masks (``use_occlusion=False``; the right-view
+disparities may then be ``None``), the release's divisor.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Dict, List, NamedTuple, Optional, Protocol, Sequence
+
+import torch
+from torch import Tensor, nn
+
+from ..geometry import KITTI_BASELINE_M, check_intrinsics, flip_intrinsics
+from ._utils import check_map, check_same_shape
+from .disparity import disparity_loss
+from .occlusion import stereo_occlusion_mask
+from .photometric import DEFAULT_SSIM_WEIGHT
+from .scene_flow import scene_flow_loss
+from .smoothness import DEFAULT_SMOOTH_BETA
+
+__all__ = [
+    "DEFAULT_GAMMA",
+    "DEFAULT_DISP_SMOOTH_WEIGHT",
+    "DEFAULT_SF_POINTS_WEIGHT",
+    "DEFAULT_SF_SMOOTH_WEIGHT",
+    "SMOOTH_DIVISOR_BASE",
+    "StereoImages",
+    "SceneFlowPrediction",
+    "SelfSupPasses",
+    "LossOutput",
+    "sequence_weights",
+    "balance_by_max",
+    "run_selfsup_passes",
+    "SelfSupSceneFlowLoss",
+]
+
+#: Decay of the per-iteration weight gamma^(N-i-1) (RAFT sequence loss; RAFT-MSF ``_gamma``).
+DEFAULT_GAMMA = 0.8
+#: lambda_d_sm, weight of the disparity smoothness (Self-Mono-SF ``_disp_smooth_w``).
+DEFAULT_DISP_SMOOTH_WEIGHT = 0.1
+#: lambda_sf_pnt, weight of the 3-D point term (Self-Mono-SF ``_sf_3d_pts``).
+DEFAULT_SF_POINTS_WEIGHT = 0.2
+#: lambda_sf_sm, weight of the 3-D smoothness (Self-Mono-SF ``_sf_3d_sm``).
+DEFAULT_SF_SMOOTH_WEIGHT = 200.0
+#: The release divides the smoothness terms of iteration i by SMOOTH_DIVISOR_BASE ** i.
+SMOOTH_DIVISOR_BASE = 2.0
+
+
+@dataclass(frozen=True)
+class StereoImages:
+    """The four images of one training sample, each (B, 3, H, W) in [0, 1], same shape.
+
+    left1, left2: left camera at t and t+1; right1, right2: right camera at t and t+1.
+    """
+
+    left1: Tensor
+    left2: Tensor
+    right1: Tensor
+    right2: Tensor
+
+    def __post_init__(self) -> None:
+        check_map(self.left1, "left1", channels=3)
+        for name in ("left2", "right1", "right2"):
+            check_same_shape(getattr(self, name), self.left1, name, "left1")
+
+    @property
+    def width(self) -> int:
+        return self.left1.shape[-1]
+
+
+class SceneFlowPrediction(Protocol):
+    """What the loss reads from a model pass: per-iteration lists, first iteration first."""
+
+    disp: Sequence[Tensor]  # (B, 1, H, W), fraction of W
+    sf: Sequence[Tensor]  # (B, 3, H, W), metres
+
+
+class SelfSupPasses(NamedTuple):
+    """Outputs of :func:`run_selfsup_passes`, in the argument order of ``SelfSupSceneFlowLoss.forward``."""
+
+    fwd: SceneFlowPrediction  # L1 -> L2: disparity of t, forward scene flow (with grad)
+    bwd: SceneFlowPrediction  # L2 -> L1: disparity of t+1, backward scene flow (with grad)
+    disp_r1: List[Tensor]  # right disparity of t per iteration, flipped back, no grad
+    disp_r2: List[Tensor]  # right disparity of t+1 per iteration, flipped back, no grad
+
+
+class LossOutput(NamedTuple):
+    """A loss value to backpropagate and its detached parts for logging."""
+
+    total: Tensor
+    terms: Dict[str, Tensor]
+
+
+def sequence_weights(num_iterations: int, gamma: float = DEFAULT_GAMMA) -> List[float]:
+    """Per-iteration weights gamma^(N-i-1), i = 0..N-1: the last iteration weighs 1."""
+    if num_iterations < 1:
+        raise ValueError(f"num_iterations must be >= 1, got {num_iterations}")
+    if not gamma > 0:
+        raise ValueError(f"gamma must be > 0, got {gamma}")
+    return [gamma ** (num_iterations - i - 1) for i in range(num_iterations)]
+
+
+def balance_by_max(*losses: Tensor) -> Tensor:
+    """sum_k L_k * (m / L_k) with m = max_k L_k, the scales computed from detached values.
+
+    Every loss is rescaled to the largest one, so the value is K * m for K positive losses and
+    the gradient of each part is multiplied by m / L_k. A loss that is exactly 0 keeps scale 1
+    (Self-Mono-SF divides by it and gives NaN).
+
+    Args:
+        losses: 0-dim tensors, >= 0.
+
+    Returns:
+        0-dim tensor.
+    """
+    if not losses:
+        raise ValueError("balance_by_max needs at least one loss")
+    magnitudes = torch.stack([loss.detach() for loss in losses])
+    largest = magnitudes.max()
+    total = losses[0].new_zeros(())
+    for loss, magnitude in zip(losses, magnitudes):
+        scale = torch.where(magnitude > 0, largest / magnitude, torch.ones_like(magnitude))
+        total = total + loss * scale
+    return total
+
+
+def run_selfsup_passes(model: nn.Module, images: StereoImages, K_l: Tensor, K_r: Optional[Tensor] = None) -> SelfSupPasses:
+    """The four passes of one training sample (REFERENCE.md 3.5).
+
+    Args:
+        model: exposes ``forward_bidirectional(img1, img2, K) -> (fwd, bwd)``, each with
+            per-iteration ``.disp`` and ``.sf`` lists (:class:`SceneFlowPrediction`).
+        images: the sample's four (B, 3, H, W) images.
+        K_l: (B, 3, 3) left intrinsics for H x W.
+        K_r: (B, 3, 3) right intrinsics for H x W; ``None`` uses K_l (rectified KITTI: same f, c).
+
+    Returns:
+        SelfSupPasses(fwd, bwd, disp_r1, disp_r2): the left passes with autograd; the right
+        disparities from the horizontally flipped right pair (intrinsics mirrored with
+        :func:`raft_msf.geometry.flip_intrinsics`), run under ``torch.no_grad`` and flipped back.
+    """
+    check_intrinsics(K_l, "K_l")
+    K_r = K_l if K_r is None else K_r
+    check_intrinsics(K_r, "K_r")
+    fwd, bwd = model.forward_bidirectional(images.left1, images.left2, K_l)
+    with torch.no_grad():
+        fwd_r, bwd_r = model.forward_bidirectional(
+            images.right1.flip(-1), images.right2.flip(-1), flip_intrinsics(K_r, images.width)
+        )
+    disp_r1 = [disp.flip(-1) for disp in fwd_r.disp]
+    disp_r2 = [disp.flip(-1) for disp in bwd_r.disp]
+    return SelfSupPasses(fwd, bwd, disp_r1, disp_r2)
+
+
+class SelfSupSceneFlowLoss(nn.Module):
+    """Self-supervised scene-flow + disparity loss over all GRU iterations, max-balanced.
+
+    Args:
+        ssim_weight: alpha of the photometric distance (SSIM share).
+        disp_smooth_weight: lambda_d_sm.
+        sf_points_weight: lambda_sf_pnt (0 switches the 3-D point term off).
+        sf_smooth_weight: lambda_sf_sm.
+        smooth_beta: edge sensitivity beta of both smoothness terms.
+        gamma: per-iteration decay of the sequence weights gamma^(N-i-1).
+        per_iteration_smooth_divisor: divide the smoothness terms of iteration i by 2^i
+            (the released code); off by default (the paper's equation).
+        baseline: stereo baseline in metres (disparity -> depth).
+        use_occlusion: use the stereo occlusion and temporal disocclusion masks (the
+            Self-Mono-SF "NoOcc" ablation is False).
+    """
+
+    def __init__(
+        self,
+        ssim_weight: float = DEFAULT_SSIM_WEIGHT,
+        disp_smooth_weight: float = DEFAULT_DISP_SMOOTH_WEIGHT,
+        sf_points_weight: float = DEFAULT_SF_POINTS_WEIGHT,
+        sf_smooth_weight: float = DEFAULT_SF_SMOOTH_WEIGHT,
+        smooth_beta: float = DEFAULT_SMOOTH_BETA,
+        gamma: float = DEFAULT_GAMMA,
+        per_iteration_smooth_divisor: bool = False,
+        baseline: float = KITTI_BASELINE_M,
+        use_occlusion: bool = True,
+    ) -> None:
+        super().__init__()
+        for name, value in (
+            ("disp_smooth_weight", disp_smooth_weight),
+            ("sf_points_weight", sf_points_weight),
+            ("sf_smooth_weight", sf_smooth_weight),
+        ):
+            if value < 0:
+                raise ValueError(f"{name} must be >= 0, got {value}")
+        if not 0.0 <= ssim_weight <= 1.0:
+            raise ValueError(f"ssim_weight must be in [0, 1], got {ssim_weight}")
+        if not gamma > 0:
+            raise ValueError(f"gamma must be > 0, got {gamma}")
+        if not baseline > 0:
+            raise ValueError(f"baseline must be > 0, got {baseline}")
+        self.ssim_weight = ssim_weight
+        self.disp_smooth_weight = disp_smooth_weight
+        self.sf_points_weight = sf_points_weight
+        self.sf_smooth_weight = sf_smooth_weight
+        self.smooth_beta = smooth_beta
+        self.gamma = gamma
+        self.per_iteration_smooth_divisor = per_iteration_smooth_divisor
+        self.baseline = baseline
+        self.use_occlusion = use_occlusion
+
+    def extra_repr(self) -> str:
+        return (
+            f"ssim_weight={self.ssim_weight}, disp_smooth_weight={self.disp_smooth_weight}, "
+            f"sf_points_weight={self.sf_points_weight}, sf_smooth_weight={self.sf_smooth_weight}, "
+            f"smooth_beta={self.smooth_beta}, gamma={self.gamma}, "
+            f"per_iteration_smooth_divisor={self.per_iteration_smooth_divisor}, baseline={self.baseline}, "
+            f"use_occlusion={self.use_occlusion}"
+        )
+
+    def _check_predictions(
+        self,
+        images: StereoImages,
+        fwd: SceneFlowPrediction,
+        bwd: SceneFlowPrediction,
+        disp_r1: Optional[Sequence[Tensor]],
+        disp_r2: Optional[Sequence[Tensor]],
+    ) -> int:
+        lists = {"fwd.disp": fwd.disp, "fwd.sf": fwd.sf, "bwd.disp": bwd.disp, "bwd.sf": bwd.sf}
+        if self.use_occlusion:
+            if disp_r1 is None or disp_r2 is None:
+                raise ValueError("disp_r1 and disp_r2 are required when use_occlusion=True")
+            lists.update({"disp_r1": disp_r1, "disp_r2": disp_r2})
+        lengths = {name: len(values) for name, values in lists.items()}
+        if len(set(lengths.values())) != 1 or lengths["fwd.disp"] == 0:
+            raise ValueError(f"every prediction list needs the same number (>= 1) of iterations, got {lengths}")
+        b, _, h, w = images.left1.shape
+        for name, values in lists.items():
+            channels = 3 if name.endswith(".sf") else 1
+            for i, tensor in enumerate(values):
+                check_map(tensor, f"{name}[{i}]", channels=channels)
+                if tensor.shape != (b, channels, h, w):
+                    raise ValueError(
+                        f"{name}[{i}] must be ({b}, {channels}, {h}, {w}) (the image resolution), got {tuple(tensor.shape)}"
+                    )
+        return lengths["fwd.disp"]
+
+    def forward(
+        self,
+        images: StereoImages,
+        K: Tensor,
+        fwd: SceneFlowPrediction,
+        bwd: SceneFlowPrediction,
+        disp_r1: Optional[Sequence[Tensor]] = None,
+        disp_r2: Optional[Sequence[Tensor]] = None,
+    ) -> LossOutput:
+        """Total loss over all iterations.
+
+        Args:
+            images: the four (B, 3, H, W) images of the sample.
+            K: (B, 3, 3) left intrinsics for H x W (frames t and t+1).
+            fwd: L1 -> L2 pass: ``disp`` N x (B, 1, H, W) of t, ``sf`` N x (B, 3, H, W) t -> t+1.
+            bwd: L2 -> L1 pass: ``disp`` of t+1, ``sf`` t+1 -> t.
+            disp_r1, disp_r2: N x (B, 1, H, W) right-view disparities of t and t+1 (flipped
+                back, no grad needed: only the detached occlusion masks use them).
+
+        Returns:
+            LossOutput(total, terms); see the module docstring for the terms.
+        """
+        n = self._check_predictions(images, fwd, bwd, disp_r1, disp_r2)
+        check_intrinsics(K)
+        names = ("disp", "sf", "disp_photo", "disp_smooth", "sf_image", "sf_points", "sf_smooth")
+        sums = {name: images.left1.new_zeros(()) for name in names}
+        for i, weight in enumerate(sequence_weights(n, self.gamma)):
+            divisor = SMOOTH_DIVISOR_BASE**i if self.per_iteration_smooth_divisor else 1.0
+            if self.use_occlusion:
+                occ1 = stereo_occlusion_mask(disp_r1[i])
+                occ2 = stereo_occlusion_mask(disp_r2[i])
+            else:
+                occ1 = occ2 = None
+            disp_t1 = disparity_loss(images.left1, images.right1, fwd.disp[i], occ1, self.ssim_weight, self.smooth_beta)
+            disp_t2 = disparity_loss(images.left2, images.right2, bwd.disp[i], occ2, self.ssim_weight, self.smooth_beta)
+            disp_photo = disp_t1.photometric + disp_t2.photometric
+            disp_smooth = (disp_t1.smoothness + disp_t2.smoothness) / divisor
+            sf = scene_flow_loss(
+                images.left1,
+                images.left2,
+                fwd.disp[i],
+                bwd.disp[i],
+                fwd.sf[i],
+                bwd.sf[i],
+                K,
+                occ1,
+                occ2,
+                disocclusion=self.use_occlusion,
+                ssim_weight=self.ssim_weight,
+                smooth_beta=self.smooth_beta,
+                baseline=self.baseline,
+            )
+            sf_smooth = sf.smoothness / divisor
+            parts = {
+                "disp": disp_photo + self.disp_smooth_weight * disp_smooth,
+                "sf": sf.image + self.sf_points_weight * sf.points + self.sf_smooth_weight * sf_smooth,
+                "disp_photo": disp_photo,
+                "disp_smooth": disp_smooth,
+                "sf_image": sf.image,
+                "sf_points": sf.points,
+                "sf_smooth": sf_smooth,
+            }
+            for name in names:
+                sums[name] = sums[name] + weight * parts[name]
+        total = balance_by_max(sums["disp"], sums["sf"])
+        terms = {"total": total.detach(), **{name: value.detach() for name, value in sums.items()}}
+        return LossOutput(total, terms)

@@ -1,0 +1,71 @@
+import pytest
+import torch
+
+from raft_msf.losses import photometric_distance, ssim_term
+from raft_msf.losses.photometric import SSIM_C1
+
+
+def _images(seed=0, shape=(2, 3, 12, 16), dtype=torch.float64):
+    g = torch.Generator().manual_seed(seed)
+    return torch.rand(shape, generator=g, dtype=dtype), torch.rand(shape, generator=g, dtype=dtype)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_identical_images_give_zero(dtype):
+    x, _ = _images(dtype=dtype)
+    out = photometric_distance(x, x.clone())
+    assert out.shape == (2, 1, 12, 16) and out.dtype == dtype
+    assert torch.allclose(out, torch.zeros_like(out), atol=1e-6)
+
+
+def test_ssim_term_bounds_and_zero_border():
+    x, y = _images()
+    term = ssim_term(x, y)
+    assert term.shape == x.shape
+    assert term.min() >= 0 and term.max() <= 1
+    assert term[..., 1:-1, 1:-1].mean() > 0.1  # random images are dissimilar
+    border = torch.ones_like(term, dtype=torch.bool)
+    border[..., 1:-1, 1:-1] = False
+    assert torch.all(term[border] == 0)
+
+
+def test_ssim_term_of_constant_images_matches_closed_form():
+    # Constant images: all variances vanish, SSIM = (2ab + C1) / (a^2 + b^2 + C1).
+    a, b = 0.2, 0.7
+    x = torch.full((1, 3, 6, 7), a, dtype=torch.float64)
+    y = torch.full((1, 3, 6, 7), b, dtype=torch.float64)
+    ssim = (2 * a * b + SSIM_C1) / (a * a + b * b + SSIM_C1)
+    expected = (1 - ssim) / 2
+    term = ssim_term(x, y)
+    assert torch.allclose(term[..., 1:-1, 1:-1], torch.full_like(term[..., 1:-1, 1:-1], expected))
+
+
+def test_photometric_weights_split_l1_sum_and_ssim_mean():
+    x, y = _images()
+    l1_sum = (x - y).abs().sum(dim=1, keepdim=True)
+    ssim_mean = ssim_term(x, y).mean(dim=1, keepdim=True)
+    assert torch.allclose(photometric_distance(x, y, ssim_weight=0.0), l1_sum)
+    assert torch.allclose(photometric_distance(x, y, ssim_weight=1.0), ssim_mean)
+    assert torch.allclose(photometric_distance(x, y), 0.15 * l1_sum + 0.85 * ssim_mean)
+
+
+def test_gradient_reaches_both_images():
+    x, y = _images(shape=(1, 2, 4, 5))
+    x.requires_grad_(True)
+    y.requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda a, b: photometric_distance(a, b).sum(), (x, y), fast_mode=True)
+
+
+@pytest.mark.parametrize(
+    "x_shape, y_shape, match",
+    [((1, 3, 8, 8), (1, 3, 8, 9), "same shape"), ((3, 8, 8), (3, 8, 8), "4-D"), ((1, 3, 2, 8), (1, 3, 2, 8), "H, W >= 3")],
+)
+def test_bad_inputs_raise(x_shape, y_shape, match):
+    with pytest.raises(ValueError, match=match):
+        photometric_distance(torch.rand(x_shape), torch.rand(y_shape))
+
+
+def test_bad_ssim_weight_raises():
+    x, y = _images()
+    with pytest.raises(ValueError, match="ssim_weight"):
+        photometric_distance(x, y, ssim_weight=1.5)

@@ -1,0 +1,80 @@
+import pytest
+import torch
+
+from raft_msf.losses import scene_flow_loss, stereo_occlusion_mask
+
+
+def _loss(s, sf_fwd=None, sf_bwd=None, **kwargs):
+    return scene_flow_loss(
+        s.img_l1,
+        s.img_l2,
+        s.disp_l1,
+        s.disp_l2,
+        s.sf_fwd if sf_fwd is None else sf_fwd,
+        s.sf_bwd if sf_bwd is None else sf_bwd,
+        s.K,
+        stereo_occlusion_mask(s.disp_r1),
+        stereo_occlusion_mask(s.disp_r2),
+        **kwargs,
+    )
+
+
+@pytest.mark.parametrize("translation", [(0.2, 0.05, -0.4), (-0.3, 0.1, 0.6)])
+def test_exact_rigid_motion_gives_zero_point_loss(scene_factory, translation):
+    s = scene_factory(translation=translation)
+    right = _loss(s)
+    wrong = _loss(s, s.sf_fwd + 0.1, s.sf_bwd - 0.1)
+    assert right.points < 1e-8  # P2 is linear in the pixel, so bilinear sampling is exact
+    assert right.smoothness == 0  # constant scene flow
+    assert wrong.points > 0.01
+    # Bilinear resampling of the texture plus the SSIM windows touching the image border.
+    assert right.image < 0.04 and wrong.image > 2 * right.image
+
+
+def test_static_scene_gives_zero(scene_factory):
+    s = scene_factory(translation=(0.0, 0.0, 0.0))
+    terms = _loss(s)
+    assert terms.image < 1e-10 and terms.points < 1e-10 and terms.smoothness == 0
+
+
+def test_float32_matches_float64(scene_factory):
+    s64 = scene_factory()
+    s32 = scene_factory(dtype=torch.float32)
+    t64, t32 = _loss(s64), _loss(s32)
+    assert t32.image.dtype == torch.float32
+    assert torch.allclose(t32.image.double(), t64.image, atol=1e-4)
+    assert t32.points < 1e-5
+
+
+def test_smoothness_is_normalised_by_distance(scene_factory):
+    near = scene_factory(z0=4.0, translation=(0.0, 0.0, 0.0))
+    far = scene_factory(z0=8.0, translation=(0.0, 0.0, 0.0))
+    u = torch.arange(near.sf_fwd.shape[-1], dtype=torch.float64)
+    bumpy = torch.zeros_like(near.sf_fwd)
+    bumpy[:, 0] = 0.01 * (u % 2)  # zig-zag: second difference 0.02 everywhere
+    s_near = _loss(near, bumpy, bumpy).smoothness
+    s_far = _loss(far, bumpy, bumpy).smoothness
+    assert s_near > 0
+    # Same texture, same |P| pattern up to the depth factor: the ratio is z_far / z_near.
+    assert torch.allclose(s_near / s_far, torch.tensor(2.0, dtype=torch.float64), rtol=1e-6)
+
+
+def test_gradients_reach_disparities_and_scene_flows(plane_scene):
+    s = plane_scene
+    inputs = [t.clone().requires_grad_(True) for t in (s.disp_l1 * 1.05, s.disp_l2, s.sf_fwd + 0.05, s.sf_bwd)]
+    terms = scene_flow_loss(s.img_l1, s.img_l2, *inputs, s.K)
+    (terms.image + terms.points + terms.smoothness).backward()
+    for t in inputs:
+        assert t.grad is not None and torch.isfinite(t.grad).all() and t.grad.abs().sum() > 0
+
+
+def test_bad_inputs_raise(plane_scene):
+    s = plane_scene
+    with pytest.raises(ValueError, match="3 channel"):
+        scene_flow_loss(s.img_l1, s.img_l2, s.disp_l1, s.disp_l2, s.disp_l1, s.sf_bwd, s.K)
+    with pytest.raises(ValueError, match="spatial size"):
+        scene_flow_loss(s.img_l1, s.img_l2, s.disp_l1[..., :-1], s.disp_l2, s.sf_fwd, s.sf_bwd, s.K)
+    with pytest.raises(ValueError, match="3, 3"):
+        scene_flow_loss(s.img_l1, s.img_l2, s.disp_l1, s.disp_l2, s.sf_fwd, s.sf_bwd, s.K[0])
+    with pytest.raises(ValueError, match="one .3, 3. matrix per batch"):
+        scene_flow_loss(s.img_l1, s.img_l2, s.disp_l1, s.disp_l2, s.sf_fwd, s.sf_bwd, s.K.expand(2, 3, 3))
