@@ -1,0 +1,23 @@
+# RAFT-MSF at the released size (without the unused sf_head): 5,743,871 parameters.
+# Flat mapping of raft_msf.model.RAFTMSFConfig fields (= RAFTMSF constructor arguments).
+feature_dim: 256
+hidden_dim: 128
+context_dim: 128
+encoder_dims: [64, 96, 128]
+corr_levels: 4
+corr_radius: 4
+alternate_corr: false
+motion_corr_dims: [256, 192]
+motion_state_dims: [128, 64]
+motion_dim: 128
+head_dims: [64, 32]
+mask_dim: 256
+disp_init: two_convs
+disp_init_dim: 128
+disp_init_grad: true
+mask_detach: true
+first_lookup_raw_logit: false
+iters: 10
+mixed_precision: false
+baseline: 0.54
+max_disp: 0.3

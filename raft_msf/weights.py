@@ -1,0 +1,197 @@
+"""Model weights on disk: safetensors tensors + the model config as JSON, never a pickle.
+
+Layout: ``save_weights(model, "weights/kitti")`` writes the directory ``weights/kitti/`` with
+
+    model.safetensors   the state dict (the config JSON is also in its metadata, key "raft_msf_config")
+    config.json         RAFTMSFConfig fields
+
+Each file is written to a temporary name in the same directory and renamed (os.replace), so
+an interrupted save never leaves a torn file. :func:`load_weights` accepts the directory, its
+model.safetensors, or any ``.safetensors`` file that carries the config in its metadata (or
+has a ``<stem>.json`` beside it).
+
+:func:`convert_released_checkpoint` turns the released RAFT-MSF ``.ckpt`` (a torch pickle,
+read with ``weights_only=True``) into this format.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from pathlib import Path
+from typing import Dict, Mapping, Optional, Tuple, Union
+
+import torch
+from safetensors import safe_open
+from safetensors.torch import save_file
+
+from .model import RAFTMSF, RAFTMSFConfig
+
+__all__ = ["WEIGHTS_FILE", "CONFIG_FILE", "save_weights", "load_weights", "load_state_dict_strict",
+           "convert_released_state_dict", "convert_released_checkpoint"]
+
+WEIGHTS_FILE = "model.safetensors"
+CONFIG_FILE = "config.json"
+_META_KEY = "raft_msf_config"
+PathLike = Union[str, os.PathLike]
+
+
+def _atomic_replace(tmp: Path, final: Path) -> None:
+    try:
+        os.replace(tmp, final)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def save_weights(model: RAFTMSF, path: PathLike) -> Path:
+    """Write ``path/model.safetensors`` and ``path/config.json`` (directory created). Returns the directory."""
+    if not isinstance(model, RAFTMSF):
+        raise TypeError(f"save_weights expects a RAFTMSF model, got {type(model).__name__}")
+    directory = Path(path)
+    directory.mkdir(parents=True, exist_ok=True)
+    config_json = model.config.to_json()
+    tensors = {k: v.detach().to("cpu").contiguous() for k, v in model.state_dict().items()}
+    tmp = directory / f".{WEIGHTS_FILE}.tmp-{os.getpid()}"
+    try:
+        save_file(tensors, str(tmp), metadata={_META_KEY: config_json, "format": "pt"})
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    _atomic_replace(tmp, directory / WEIGHTS_FILE)
+    tmp = directory / f".{CONFIG_FILE}.tmp-{os.getpid()}"
+    tmp.write_text(config_json)
+    _atomic_replace(tmp, directory / CONFIG_FILE)
+    return directory
+
+
+def _resolve(path: PathLike) -> Tuple[Path, Optional[Path]]:
+    """(weights file, config file or None) for a directory or a .safetensors path."""
+    p = Path(path)
+    if p.is_dir():
+        weights = p / WEIGHTS_FILE
+        if not weights.is_file():
+            raise FileNotFoundError(f"{p} is a directory without {WEIGHTS_FILE}")
+        config = p / CONFIG_FILE
+        return weights, config if config.is_file() else None
+    if not p.is_file():
+        raise FileNotFoundError(f"weights not found: {p} (expected a directory written by save_weights or a .safetensors file)")
+    if p.suffix != ".safetensors":
+        raise ValueError(f"{p}: expected a .safetensors file or a weights directory (pickled checkpoints are not loaded; "
+                         "use convert_released_checkpoint for the released .ckpt)")
+    for candidate in (p.with_suffix(".json"), p.with_name(CONFIG_FILE)):
+        if candidate.is_file():
+            return p, candidate
+    return p, None
+
+
+def load_state_dict_strict(model: torch.nn.Module, tensors: Mapping[str, torch.Tensor], source: str = "weights") -> None:
+    """Load ``tensors`` into ``model``, raising ValueError that lists missing, unexpected and mismatched keys."""
+    expected = model.state_dict()
+    missing = sorted(set(expected) - set(tensors))
+    unexpected = sorted(set(tensors) - set(expected))
+    mismatched = sorted(
+        f"{k}: file {tuple(tensors[k].shape)} vs model {tuple(expected[k].shape)}"
+        for k in set(expected) & set(tensors) if tuple(tensors[k].shape) != tuple(expected[k].shape)
+    )
+    if missing or unexpected or mismatched:
+        parts = []
+        for label, keys in (("missing keys", missing), ("unexpected keys", unexpected), ("shape mismatches", mismatched)):
+            if keys:
+                shown = ", ".join(keys[:12]) + (f", ... ({len(keys) - 12} more)" if len(keys) > 12 else "")
+                parts.append(f"{len(keys)} {label}: {shown}")
+        raise ValueError(f"{source} do not match the model config; " + "; ".join(parts))
+    model.load_state_dict(dict(tensors), strict=True)
+
+
+def load_weights(path: PathLike, map_location: Union[str, torch.device] = "cpu",
+                 config: Optional[RAFTMSFConfig] = None) -> RAFTMSF:
+    """Build a RAFTMSF from the stored config and load its tensors (safetensors only; nothing is unpickled).
+
+    Args:
+        path: a directory written by :func:`save_weights`, or a ``.safetensors`` file.
+        map_location: device for the model.
+        config: overrides the stored config (e.g. to change ``iters`` or ``mixed_precision``).
+
+    Raises:
+        ValueError: no config found, or the tensors do not match it (missing / unexpected /
+            mismatched-shape keys are listed).
+    """
+    weights, config_path = _resolve(path)
+    with safe_open(str(weights), framework="pt", device="cpu") as f:
+        metadata = f.metadata() or {}
+        tensors: Dict[str, torch.Tensor] = {k: f.get_tensor(k) for k in f.keys()}
+    if config is None:
+        if config_path is not None:
+            config = RAFTMSFConfig.from_json(config_path)
+        elif _META_KEY in metadata:
+            config = RAFTMSFConfig.from_json(metadata[_META_KEY])
+        else:
+            raise ValueError(f"{weights}: no model config ({CONFIG_FILE} beside it or '{_META_KEY}' metadata); "
+                             "pass config=RAFTMSFConfig(...)")
+    model = RAFTMSF.from_config(config)
+    load_state_dict_strict(model, tensors, source=f"weights in {weights}")
+    return model.to(map_location)
+
+
+# ---- the released checkpoint ---------------------------------------------------------------
+
+# Released module names -> ours (Bayrambai/raft-msf models/raft_sf.py, update.py, extractor.py).
+_RENAMES = [
+    (r"^disp_head\.0\.0\.", "disp_init_head.layers.0."),
+    (r"^disp_head\.1\.0\.", "disp_init_head.layers.2."),
+    (r"^update_block\.encoder\.convc1\.", "update_block.encoder.corr.0."),
+    (r"^update_block\.encoder\.convc2\.", "update_block.encoder.corr.2."),
+    (r"^update_block\.encoder\.convf1\.", "update_block.encoder.flow.0."),
+    (r"^update_block\.encoder\.convf2\.", "update_block.encoder.flow.2."),
+    (r"^update_block\.encoder\.convd1\.", "update_block.encoder.disp.0."),
+    (r"^update_block\.encoder\.convd2\.", "update_block.encoder.disp.2."),
+    (r"^update_block\.encoder\.convsf1\.", "update_block.encoder.sf.0."),
+    (r"^update_block\.encoder\.convsf2\.", "update_block.encoder.sf.2."),
+    (r"^update_block\.conv_d1\.(\d)\.0\.", lambda m: f"update_block.disp_head.{2 * int(m.group(1))}."),
+    (r"^update_block\.conv_sf\.(\d)\.0\.", lambda m: f"update_block.sf_head.{2 * int(m.group(1))}."),
+]
+_DROP = (re.compile(r"^sf_head\."), re.compile(r"^update_block\.flow_head\."), re.compile(r"\.norm3\."))
+
+
+def convert_released_state_dict(state_dict: Mapping[str, torch.Tensor]) -> Dict[str, torch.Tensor]:
+    """Map a released RAFT-MSF state dict onto :class:`RAFTMSF` (default config) names.
+
+    Strips the ``_model.`` / ``module.`` prefixes, drops the unused ``sf_head``, leftover RAFT
+    ``flow_head`` keys and the encoders' ``norm3`` aliases (the same BatchNorm is also stored
+    as ``downsample.1``), and renames the update-block and init-head modules.
+    """
+    out: Dict[str, torch.Tensor] = {}
+    for key, value in state_dict.items():
+        if not isinstance(value, torch.Tensor):
+            continue
+        k = key
+        for prefix in ("_model.", "module."):
+            if k.startswith(prefix):
+                k = k[len(prefix):]
+        if any(p.search(k) for p in _DROP):
+            continue
+        for pattern, repl in _RENAMES:
+            k = re.sub(pattern, repl, k)
+        out[k] = value
+    return out
+
+
+def convert_released_checkpoint(ckpt_path: PathLike, out_dir: Optional[PathLike] = None, **config_overrides) -> RAFTMSF:
+    """Load the released ``checkpoint_*.ckpt`` (with ``torch.load(weights_only=True)``) into a RAFTMSF.
+
+    The model uses the default config with ``disp_init_grad=False`` and ``first_lookup_raw_logit=True``
+    (the release's behaviour; override with keyword arguments). Written with :func:`save_weights`
+    to ``out_dir`` when given.
+    """
+    ckpt = torch.load(str(ckpt_path), map_location="cpu", weights_only=True)
+    state = ckpt.get("state_dict", ckpt) if isinstance(ckpt, dict) else None
+    if not isinstance(state, dict):
+        raise ValueError(f"{ckpt_path}: expected a dict with a 'state_dict' entry, got {type(ckpt).__name__}")
+    settings = dict(disp_init_grad=False, first_lookup_raw_logit=True)
+    settings.update(config_overrides)
+    model = RAFTMSF(**settings)
+    load_state_dict_strict(model, convert_released_state_dict(state), source=f"converted tensors of {ckpt_path}")
+    if out_dir is not None:
+        save_weights(model, out_dir)
+    return model
