@@ -1,0 +1,187 @@
+"""The training loop: loss goes down, bit-for-bit resume, resume after SIGKILL, logging, errors."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import pytest
+import torch
+
+from raft_msf.train import ConfigError, Trainer, load_checkpoint, load_train_config, train
+from raft_msf.train.checkpoint import list_checkpoints
+
+from .conftest import tiny_overrides
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def _params(path):
+    return load_checkpoint(path)["model"]
+
+
+def test_short_run_lowers_the_loss(synthetic_root, tmp_path):
+    # overfit a fixed pair of samples: no augmentation, no flips, one batch of 2 repeated
+    cfg = load_train_config(None, tiny_overrides(
+        synthetic_root, tmp_path / "run", total_steps=16, checkpoint_every=0, log_every=4,
+        augmentation__enabled="false", data__flip_prob=0.0,
+        data__split_file=_two_pair_split(synthetic_root, tmp_path)))
+    result = train(cfg)
+    losses = [v for _, v in result.loss_history]
+    assert result.final_step == 16 and len(losses) == 16
+    first, last = sum(losses[:3]) / 3, sum(losses[-3:]) / 3
+    assert last < 0.7 * first, losses
+    records = [json.loads(l) for l in result.log_path.read_text().splitlines()]
+    assert [r["step"] for r in records] == [4, 8, 12, 16] and all(r["kind"] == "train" for r in records)
+    assert {"loss", "lr", "disp", "sf", "grad_norm", "step_time_s"} <= set(records[0])
+    assert (result.weights_path / "model.safetensors").is_file()
+    assert result.last_checkpoint is not None and load_checkpoint(result.last_checkpoint)["step"] == 16
+
+
+def _two_pair_split(root: Path, tmp_path: Path) -> Path:
+    lines = (root / "raw" / "train_files.txt").read_text().splitlines()[:2]
+    path = tmp_path / "two_pairs.txt"
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def test_resume_is_bit_for_bit(synthetic_root, tmp_path):
+    threads = torch.get_num_threads()
+    try:
+        # 8 pairs / global batch 2 = 4 steps per epoch: 6 steps cross an epoch boundary; with augmentation and flips
+        common = dict(total_steps=6, checkpoint_every=3, grad_accum_steps=2, batch_size=1)
+        full = train(load_train_config(None, tiny_overrides(synthetic_root, tmp_path / "full", **common)))
+        part_cfg = load_train_config(None, tiny_overrides(synthetic_root, tmp_path / "part", **common))
+        part_cfg.total_steps = 3  # stop after the first checkpoint
+        first = train(part_cfg)
+        assert first.final_step == 3
+        resumed = train(load_train_config(None, tiny_overrides(synthetic_root, tmp_path / "part", **common)), resume=True)
+    finally:
+        torch.set_num_threads(threads)
+    assert resumed.start_step == 3 and resumed.final_step == 6
+    assert full.loss_history[3:] == resumed.loss_history  # the same batches, the same losses
+    a, b = _params(full.last_checkpoint), _params(resumed.last_checkpoint)
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+    sa, sb = load_checkpoint(full.last_checkpoint), load_checkpoint(resumed.last_checkpoint)
+    for ga, gb in zip(sa["optimizer"]["state"].values(), sb["optimizer"]["state"].values()):
+        assert torch.equal(ga["exp_avg"], gb["exp_avg"]) and torch.equal(ga["exp_avg_sq"], gb["exp_avg_sq"])
+    # the resumed log continues the first one without duplicates
+    steps = [json.loads(l)["step"] for l in resumed.log_path.read_text().splitlines()]
+    assert steps == [1, 2, 3, 4, 5, 6]
+
+
+def _run_cli(args, **kw):
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
+    return subprocess.Popen([sys.executable, "-m", "raft_msf.train", *args], cwd=REPO, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, **kw)
+
+
+def test_resume_after_sigkill(synthetic_root, tmp_path):
+    out = tmp_path / "killed"
+    ov = tiny_overrides(synthetic_root, out, total_steps=400, checkpoint_every=1, keep_checkpoints=0)
+    proc = _run_cli(ov)
+    ckdir = out / "checkpoints"
+    deadline = time.time() + 90
+    try:
+        while time.time() < deadline and proc.poll() is None:
+            if len(list_checkpoints(ckdir)) >= 2:
+                break
+            time.sleep(0.05)
+        assert proc.poll() is None, proc.stdout.read()
+        assert list_checkpoints(ckdir), "no checkpoint appeared in 90 s"
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    # every file a killed writer left behind is either absent or complete
+    saved = list_checkpoints(ckdir)
+    for p in saved:
+        load_checkpoint(p)
+    k = max(load_checkpoint(p)["step"] for p in saved)
+    target = k + 2
+    resumed = _run_cli([*ov, f"total_steps={target}", "--resume"])
+    text, _ = resumed.communicate(timeout=120)
+    assert resumed.returncode == 0, text
+    assert f"at step {k}" in text and f"done: step {target}" in text, text
+    steps = [load_checkpoint(p)["step"] for p in list_checkpoints(ckdir)]  # all load: none torn
+    assert max(steps) == target and set(range(k + 1, target + 1)) <= set(steps)
+
+
+def test_validation_and_tensorboard_fallback(synthetic_root, tmp_path, monkeypatch):
+    import builtins
+
+    real_import = builtins.__import__
+
+    def no_tensorboard(name, *args, **kwargs):
+        if name.startswith("torch.utils.tensorboard"):
+            raise ImportError("No module named 'tensorboard'")
+        return real_import(name, *args, **kwargs)
+
+    monkeypatch.setattr(builtins, "__import__", no_tensorboard)
+    split = synthetic_root / "raw" / "train_files.txt"
+    cfg = load_train_config(None, tiny_overrides(
+        synthetic_root, tmp_path / "val", total_steps=2, val_every=2, data__val_split_file=split,
+        data__val_max_batches=2, tensorboard="true"))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        result = train(cfg)
+    tb_warnings = [w for w in caught if "TensorBoard" in str(w.message)]
+    assert len(tb_warnings) == 1 and "not installed" in str(tb_warnings[0].message)
+    assert len(result.val_history) == 1 and result.val_history[0][0] == 2
+    records = [json.loads(l) for l in result.log_path.read_text().splitlines()]
+    val = [r for r in records if r["kind"] == "val"]
+    assert len(val) == 1 and val[0]["total"] > 0
+
+
+def test_tensorboard_writes_events_when_installed(synthetic_root, tmp_path):
+    pytest.importorskip("tensorboard")
+    cfg = load_train_config(None, tiny_overrides(synthetic_root, tmp_path / "tb", total_steps=1, tensorboard="true",
+                                                 image_every=1))
+    train(cfg)
+    assert list((tmp_path / "tb" / "tensorboard").glob("events.out.tfevents.*"))
+
+
+def test_bf16_step_on_cpu(synthetic_root, tmp_path):
+    cfg = load_train_config(None, tiny_overrides(synthetic_root, tmp_path / "bf16", total_steps=1,
+                                                 mixed_precision="bf16"))
+    result = train(cfg)
+    assert result.final_step == 1 and all(v == v for _, v in result.loss_history)
+
+
+def test_fp16_on_cpu_is_a_clear_error(synthetic_root, tmp_path):
+    cfg = load_train_config(None, tiny_overrides(synthetic_root, tmp_path / "fp16", mixed_precision="fp16", device="cpu"))
+    with pytest.raises(ConfigError, match="fp16 needs a CUDA device"):
+        Trainer(cfg)
+
+
+def test_missing_data_is_a_clear_error(tmp_path):
+    cfg = load_train_config(None, [f"output_dir={tmp_path}", "progress=false", "tensorboard=false", "device=cpu"])
+    with pytest.raises(ConfigError, match="data.root and data.split_file must be set"):
+        train(cfg)
+
+
+def test_finetune_mixed_batches(synthetic_root, tmp_path):
+    from raft_msf.train import finetune
+
+    pre = train(load_train_config(None, tiny_overrides(synthetic_root, tmp_path / "pre", total_steps=1)))
+    cfg = load_train_config(None, tiny_overrides(
+        synthetic_root, tmp_path / "ft", total_steps=3, batch_size=1, checkpoint_every=2,
+        finetune__kitti2015_root=synthetic_root / "kitti2015", finetune__init_weights=pre.weights_path,
+        optim__lr=4e-5))
+    result = finetune(cfg)
+    assert result.final_step == 3
+    records = [json.loads(l) for l in result.log_path.read_text().splitlines()]
+    assert {"total", "unsup", "disp", "flow", "disp1", "disp2", "unsup_sf"} <= set(records[-1])
+    assert all(r["disp1"] > 0 and r["flow"] > 0 for r in records)
+    # 4 GT pairs, 1 per step: epoch 1 starts at step 4; resume continues
+    again = finetune(load_train_config(None, tiny_overrides(
+        synthetic_root, tmp_path / "ft", total_steps=5, batch_size=1, checkpoint_every=2,
+        finetune__kitti2015_root=synthetic_root / "kitti2015", optim__lr=4e-5)), resume=True)
+    assert again.start_step == 3 and again.final_step == 5
