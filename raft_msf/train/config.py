@@ -24,6 +24,9 @@ from typing import Any, Dict, List, Literal, Mapping, Optional, Sequence, Tuple,
 
 import yaml
 
+from ..model.config import PRESETS as MODEL_PRESETS
+from ..model.config import load_config as load_model_preset
+
 __all__ = [
     "ConfigError",
     "DataConfig",
@@ -257,7 +260,7 @@ class TrainConfig:
 
 
 def _model_config_class():
-    from raft_msf.model.config import RAFTMSFConfig  # the model helper's dataclass
+    from raft_msf.model.config import RAFTMSFConfig
 
     return RAFTMSFConfig
 
@@ -275,10 +278,12 @@ def _find_model_yaml(name: str, base_dir: Optional[Union[str, Path]]) -> Path:
 
 
 def resolve_model_config(value: Any, base_dir: Optional[Union[str, Path]] = None) -> Any:
-    """A RAFTMSFConfig from an instance, a mapping of its fields, or the path of a model YAML."""
+    """A RAFTMSFConfig from an instance, a mapping of its fields, a preset name or the path of a model YAML."""
     cls = _model_config_class()
     if isinstance(value, cls):
         return value
+    if isinstance(value, str) and value in MODEL_PRESETS:
+        return load_model_preset(value)
     if isinstance(value, (str, os.PathLike)):
         path = _find_model_yaml(str(value), base_dir)
         try:
