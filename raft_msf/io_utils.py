@@ -37,6 +37,15 @@ __all__ = [
 PathLike = Union[str, "os.PathLike[str]"]
 
 
+_DEFAULT_FILE_MODE = 0o666
+
+
+def _current_umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
 def _fsync_dir(directory: Path) -> None:
     """Best effort: make the rename durable (not possible on every platform)."""
     try:
@@ -62,6 +71,8 @@ def atomic_path(path: PathLike, suffix: str = ".tmp") -> Iterator[Path]:
     target = Path(path)
     target.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp_name = tempfile.mkstemp(prefix=f".{target.name}.", suffix=suffix, dir=str(target.parent))
+    # mkstemp creates the file 0600; give it the mode a plain open() would (0666 minus the umask).
+    os.fchmod(fd, _DEFAULT_FILE_MODE & ~_current_umask())
     os.close(fd)
     tmp = Path(tmp_name)
     try:

@@ -12,6 +12,8 @@ from typing import Optional, Sequence, Tuple, Union
 import cv2
 import numpy as np
 
+from .io_utils import atomic_save_png
+
 __all__ = [
     "make_colorwheel",
     "flow_to_color",
@@ -205,16 +207,4 @@ def save_rgb_png(path: Union[str, os.PathLike], rgb: np.ndarray) -> Path:
     if rgb.dtype != np.uint8 or not (rgb.ndim == 2 or (rgb.ndim == 3 and rgb.shape[2] == 3)):
         raise ValueError(f"save_rgb_png expects a uint8 (H, W, 3) RGB or (H, W) image, got {rgb.dtype} {rgb.shape}")
     image = rgb if rgb.ndim == 2 else cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
-    ok, encoded = cv2.imencode(".png", image)
-    if not ok:
-        raise OSError(f"cv2 could not encode {path} as PNG")
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        tmp.write_bytes(encoded.tobytes())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    return path
+    return atomic_save_png(path, image)

@@ -25,6 +25,7 @@ import torch
 from safetensors import safe_open
 from safetensors.torch import save_file
 
+from .io_utils import atomic_path, atomic_write_text
 from .model import RAFTMSF, RAFTMSFConfig
 
 __all__ = ["WEIGHTS_FILE", "CONFIG_FILE", "save_weights", "load_weights", "load_state_dict_strict",
@@ -36,14 +37,6 @@ _META_KEY = "raft_msf_config"
 PathLike = Union[str, os.PathLike]
 
 
-def _atomic_replace(tmp: Path, final: Path) -> None:
-    try:
-        os.replace(tmp, final)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-
-
 def save_weights(model: RAFTMSF, path: PathLike) -> Path:
     """Write ``path/model.safetensors`` and ``path/config.json`` (directory created). Returns the directory."""
     if not isinstance(model, RAFTMSF):
@@ -52,16 +45,9 @@ def save_weights(model: RAFTMSF, path: PathLike) -> Path:
     directory.mkdir(parents=True, exist_ok=True)
     config_json = model.config.to_json()
     tensors = {k: v.detach().to("cpu").contiguous() for k, v in model.state_dict().items()}
-    tmp = directory / f".{WEIGHTS_FILE}.tmp-{os.getpid()}"
-    try:
+    with atomic_path(directory / WEIGHTS_FILE) as tmp:
         save_file(tensors, str(tmp), metadata={_META_KEY: config_json, "format": "pt"})
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    _atomic_replace(tmp, directory / WEIGHTS_FILE)
-    tmp = directory / f".{CONFIG_FILE}.tmp-{os.getpid()}"
-    tmp.write_text(config_json)
-    _atomic_replace(tmp, directory / CONFIG_FILE)
+    atomic_write_text(directory / CONFIG_FILE, config_json)
     return directory
 
 

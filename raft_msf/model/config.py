@@ -16,6 +16,7 @@ from typing import Any, Dict, Literal, Mapping, Tuple, Union
 import yaml
 
 from ..geometry import KITTI_BASELINE_M, MAX_DISP_FRACTION
+from ..io_utils import atomic_write_text
 
 __all__ = ["RAFTMSFConfig", "DispInit", "PRESETS", "load_config"]
 
@@ -118,7 +119,7 @@ class RAFTMSFConfig:
         """JSON text; written to ``path`` (atomically) when given."""
         text = json.dumps(self.to_dict(), indent=2, sort_keys=True) + "\n"
         if path is not None:
-            _atomic_write_text(Path(path), text)
+            atomic_write_text(path, text)
         return text
 
     @classmethod
@@ -133,7 +134,7 @@ class RAFTMSFConfig:
         """YAML text (flat mapping of the fields); written to ``path`` (atomically) when given."""
         text = yaml.safe_dump(self.to_dict(), sort_keys=False, default_flow_style=None)
         if path is not None:
-            _atomic_write_text(Path(path), text)
+            atomic_write_text(path, text)
         return text
 
     @classmethod
@@ -155,12 +156,6 @@ class RAFTMSFConfig:
         if suffix in (".yaml", ".yml"):
             return cls.from_yaml(path)
         raise ValueError(f"config file must end in .json, .yaml or .yml, got {str(path)!r}")
-
-
-def _atomic_write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 #: Named configs shipped with the package: raft_msf/configs/model_<name>.yaml.
