@@ -143,7 +143,7 @@ def corr_lookup(pyramid: List[Tensor], coords: Tensor, radius: int) -> Tensor:
         x = centre_x / 2**level + offset_x
         y = centre_y / 2**level + offset_y
         sampled = _sample_flat(corr.reshape(n, 1, h2 * w2), h2, w2, x, y)
-        out.append(sampled.view(b, h1, w1, -1))
+        out.append(sampled.view(b, h1, w1, offset_x.numel()))  # explicit K*K: -1 fails for B = 0
     return torch.cat(out, dim=-1).permute(0, 3, 1, 2).contiguous()
 
 

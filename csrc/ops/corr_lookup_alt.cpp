@@ -1,0 +1,10 @@
+// Schemas of the on-the-fly (volume-free) lookup and its backward (contracts: corr_ops.h).
+#include <torch/library.h>
+
+TORCH_LIBRARY_FRAGMENT(raft_msf, m) {
+  m.def("corr_lookup_alt(Tensor fmap1, Tensor fmap2, Tensor coords, int num_levels, int radius, float scale) -> Tensor");
+  m.def(
+      "_corr_lookup_alt_backward(Tensor grad, Tensor? fmap1, Tensor? fmap2, Tensor coords, SymInt[] fmap1_size, "
+      "SymInt[] fmap2_size, int num_levels, int radius, float scale, bool need_fmap1, bool need_fmap2, "
+      "bool need_coords) -> (Tensor, Tensor, Tensor)");
+}

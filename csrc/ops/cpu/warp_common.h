@@ -1,0 +1,379 @@
+// Shared pieces of the warping kernels (project_scene_flow, bilinear_sample, warp_by_scene_flow,
+// forward_splat): argument checks, the bilinear tap computation, the scene-flow projection with its
+// chain rule, and a deterministic scatter scheduler. Everything here mirrors
+// raft_msf/ops/reference.py, which is the written semantics; see the contracts below.
+#pragma once
+
+#include <ATen/ATen.h>
+#include <ATen/Parallel.h>
+#include <c10/util/Exception.h>
+
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
+#include <memory>
+#include <vector>
+
+#include "ops/cpu/checks.h"
+
+// ---------------------------------------------------------------------------------------------
+// Checks (in addition to checks.h; kept here so the correlation kernels' header stays untouched).
+// ---------------------------------------------------------------------------------------------
+
+// Size `dim` of `a` and `b` must agree (e.g. the batch size of two inputs).
+#define RAFT_MSF_CHECK_SAME_SIZE(a, b, dim, name_a, name_b, what)                              \
+  TORCH_CHECK((a).size(dim) == (b).size(dim), name_a " and " name_b " must have the same ", what, \
+              ", got ", (a).size(dim), " and ", (b).size(dim), " (shapes ",                    \
+              ::raft_msf::shape_str(a), " and ", ::raft_msf::shape_str(b), ")")
+
+// `a` and `b` must live on the same device.
+#define RAFT_MSF_CHECK_SAME_DEVICE(a, b, name_a, name_b)                                       \
+  TORCH_CHECK((a).device() == (b).device(), name_a " and " name_b                              \
+              " must be on the same device, got ", (a).device(), " and ", (b).device())
+
+namespace raft_msf {
+namespace warp {
+
+// Depth-range arguments of the projection: baseline > 0, 0 < min_depth < max_depth.
+inline void check_depth_args(double baseline, double min_depth, double max_depth) {
+  TORCH_CHECK(std::isfinite(baseline) && baseline > 0, "baseline must be a positive finite number (metres), got ",
+              baseline);
+  TORCH_CHECK(std::isfinite(min_depth) && min_depth > 0, "min_depth must be a positive finite number (metres), got ",
+              min_depth);
+  TORCH_CHECK(std::isfinite(max_depth) && max_depth > min_depth, "max_depth must be finite and greater than min_depth = ",
+              min_depth, ", got ", max_depth);
+}
+
+// disp (B, 1, H, W), sf (B, 3, H, W), K (B, 3, 3): ranks, channels, sizes, dtypes, devices.
+inline void check_geometry_inputs(const at::Tensor& disp, const at::Tensor& sf, const at::Tensor& K) {
+  RAFT_MSF_CHECK_DIM(disp, 4, "disp", "(B, 1, H, W)");
+  RAFT_MSF_CHECK_DIM(sf, 4, "sf", "(B, 3, H, W)");
+  RAFT_MSF_CHECK_DIM(K, 3, "K", "(B, 3, 3)");
+  RAFT_MSF_CHECK_SIZE(disp, 1, 1, "disp", "channels (dim 1)");
+  RAFT_MSF_CHECK_SIZE(sf, 1, 3, "sf", "channels (dim 1)");
+  TORCH_CHECK(K.size(1) == 3 && K.size(2) == 3, "K must be a (B, 3, 3) intrinsics tensor, got shape ",
+              shape_str(K));
+  RAFT_MSF_CHECK_SAME_SIZE(disp, sf, 0, "disp", "sf", "batch size");
+  RAFT_MSF_CHECK_SAME_SIZE(disp, K, 0, "disp", "K", "batch size");
+  TORCH_CHECK(disp.size(2) == sf.size(2) && disp.size(3) == sf.size(3),
+              "disp and sf must have the same spatial size (H, W), got shapes ", shape_str(disp), " and ",
+              shape_str(sf));
+  RAFT_MSF_CHECK_FLOATING(disp, "disp");
+  RAFT_MSF_CHECK_SAME_DTYPE(disp, sf, "disp", "sf");
+  RAFT_MSF_CHECK_SAME_DTYPE(disp, K, "disp", "K");
+  RAFT_MSF_CHECK_CPU(disp, "disp");
+  RAFT_MSF_CHECK_SAME_DEVICE(disp, sf, "disp", "sf");
+  RAFT_MSF_CHECK_SAME_DEVICE(disp, K, "disp", "K");
+}
+
+// Margin outside the map to which coordinates are clamped before the integer cast (reference.py
+// _OUTSIDE_MARGIN): taps further out have zero weight anyway; the clamp keeps int64 safe.
+constexpr double kOutsideMargin = 2.0;
+// Guard of the division by disparity (geometry.DISP_EPS).
+constexpr double kDispEps = 1e-8;
+
+// The bilinear taps of a point that fall inside the map, in the reference's order
+// (dx, dy) = (0,0), (0,1), (1,0), (1,1) with taps outside the map left out (zero padding: they
+// contribute exactly nothing, not even a NaN of a border pixel). n is their number (0..4);
+// off[k] is the flat index into an (H, W) plane, w[k] the weight, gx[k], gy[k] are d w[k] / dx
+// and d w[k] / dy.
+template <typename T>
+struct Taps {
+  int n;
+  int64_t off[4];
+  T w[4];
+  T gx[4];
+  T gy[4];
+};
+
+// Taps of the point (x, y) of a (height, width) map. Non-finite points behave as a point at
+// (-2, -2) (no tap inside), and points are clamped to [-2, W+2] x [-2, H+2] before the integer
+// cast, exactly as the reference does, so any input (NaN, Inf, 1e30) is safe.
+template <typename T>
+inline void compute_taps(T x, T y, int64_t height, int64_t width, Taps<T>& t) {
+  // Fast path, the common case: all four taps inside (0 <= x < W-1, 0 <= y < H-1; false for NaN).
+  // There floor is the truncating cast, and the result is the general path's bit for bit.
+  if (x >= T(0) && y >= T(0) && x < static_cast<T>(width - 1) && y < static_cast<T>(height - 1)) {
+    const int64_t ix0 = static_cast<int64_t>(x);
+    const int64_t iy0 = static_cast<int64_t>(y);
+    const T wx1 = x - static_cast<T>(ix0);
+    const T wy1 = y - static_cast<T>(iy0);
+    const T wx0 = T(1) - wx1;
+    const T wy0 = T(1) - wy1;
+    const int64_t o = iy0 * width + ix0;
+    t.n = 4;
+    t.off[0] = o;
+    t.off[1] = o + width;
+    t.off[2] = o + 1;
+    t.off[3] = o + width + 1;
+    t.w[0] = wx0 * wy0;
+    t.w[1] = wx0 * wy1;
+    t.w[2] = wx1 * wy0;
+    t.w[3] = wx1 * wy1;
+    t.gx[0] = -wy0;
+    t.gx[1] = -wy1;
+    t.gx[2] = wy0;
+    t.gx[3] = wy1;
+    t.gy[0] = -wx0;
+    t.gy[1] = wx0;
+    t.gy[2] = -wx1;
+    t.gy[3] = wx1;
+    return;
+  }
+  const T margin = static_cast<T>(kOutsideMargin);
+  if (!(std::isfinite(x) && std::isfinite(y))) {
+    t.n = 0;
+    return;
+  }
+  x = std::min(std::max(x, -margin), static_cast<T>(width) + margin);
+  y = std::min(std::max(y, -margin), static_cast<T>(height) + margin);
+  const T fx0 = std::floor(x);
+  const T fy0 = std::floor(y);
+  const T wx1 = x - fx0;
+  const T wy1 = y - fy0;
+  const T wx0 = T(1) - wx1;
+  const T wy0 = T(1) - wy1;
+  const int64_t ix0 = static_cast<int64_t>(fx0);
+  const int64_t iy0 = static_cast<int64_t>(fy0);
+  const bool in_x[2] = {ix0 >= 0 && ix0 <= width - 1, ix0 + 1 >= 0 && ix0 + 1 <= width - 1};
+  const bool in_y[2] = {iy0 >= 0 && iy0 <= height - 1, iy0 + 1 >= 0 && iy0 + 1 <= height - 1};
+  const T wx[2] = {wx0, wx1};
+  const T wy[2] = {wy0, wy1};
+  int n = 0;
+  for (int dx = 0; dx < 2; ++dx) {
+    if (!in_x[dx]) continue;
+    for (int dy = 0; dy < 2; ++dy) {
+      if (!in_y[dy]) continue;
+      t.off[n] = (iy0 + dy) * width + (ix0 + dx);
+      t.w[n] = wx[dx] * wy[dy];
+      t.gx[n] = dx ? wy[dy] : -wy[dy];
+      t.gy[n] = dy ? wx[dx] : -wx[dx];
+      ++n;
+    }
+  }
+  t.n = n;
+}
+
+// The validity mask of bilinear_sample: finite and inside [0, W-1] x [0, H-1].
+template <typename T>
+inline bool inside_map(T x, T y, int64_t height, int64_t width) {
+  return std::isfinite(x) && std::isfinite(y) && x >= T(0) && x <= static_cast<T>(width - 1) && y >= T(0) &&
+         y <= static_cast<T>(height - 1);
+}
+
+// samples[c * out_stride] = sum_k w_k image[c * plane + off_k] for c < channels.
+template <typename scalar_t, typename T>
+inline void sample_channels(const scalar_t* image, int64_t channels, int64_t plane, const Taps<T>& t,
+                            scalar_t* out, int64_t out_stride) {
+  if (t.n == 4) {  // all taps inside (unrolled; same order of additions)
+    for (int64_t c = 0; c < channels; ++c) {
+      const scalar_t* img = image + c * plane;
+      T acc = T(0);
+      acc += static_cast<T>(img[t.off[0]]) * t.w[0];
+      acc += static_cast<T>(img[t.off[1]]) * t.w[1];
+      acc += static_cast<T>(img[t.off[2]]) * t.w[2];
+      acc += static_cast<T>(img[t.off[3]]) * t.w[3];
+      out[c * out_stride] = static_cast<scalar_t>(acc);
+    }
+    return;
+  }
+  for (int64_t c = 0; c < channels; ++c) {
+    const scalar_t* img = image + c * plane;
+    T acc = T(0);
+    for (int k = 0; k < t.n; ++k) acc += static_cast<T>(img[t.off[k]]) * t.w[k];
+    out[c * out_stride] = static_cast<scalar_t>(acc);
+  }
+}
+
+// dL/dx, dL/dy of the samples at one point: sum_c g[c * g_stride] sum_k (gx_k, gy_k) image[c, off_k].
+template <typename scalar_t, typename T>
+inline void sample_coords_grad(const scalar_t* image, const scalar_t* g, int64_t g_stride, int64_t channels,
+                               int64_t plane, const Taps<T>& t, T& gx, T& gy) {
+  gx = T(0);
+  gy = T(0);
+  if (t.n == 0) return;
+  if (t.n == 4) {  // all taps inside (unrolled; same order of additions)
+    for (int64_t c = 0; c < channels; ++c) {
+      const scalar_t* img = image + c * plane;
+      const T v0 = static_cast<T>(img[t.off[0]]), v1 = static_cast<T>(img[t.off[1]]);
+      const T v2 = static_cast<T>(img[t.off[2]]), v3 = static_cast<T>(img[t.off[3]]);
+      T dx = T(0), dy = T(0);
+      dx += t.gx[0] * v0;
+      dy += t.gy[0] * v0;
+      dx += t.gx[1] * v1;
+      dy += t.gy[1] * v1;
+      dx += t.gx[2] * v2;
+      dy += t.gy[2] * v2;
+      dx += t.gx[3] * v3;
+      dy += t.gy[3] * v3;
+      const T gc = static_cast<T>(g[c * g_stride]);
+      gx += gc * dx;
+      gy += gc * dy;
+    }
+    return;
+  }
+  for (int64_t c = 0; c < channels; ++c) {
+    const scalar_t* img = image + c * plane;
+    T dx = T(0), dy = T(0);
+    for (int k = 0; k < t.n; ++k) {
+      const T val = static_cast<T>(img[t.off[k]]);
+      dx += t.gx[k] * val;
+      dy += t.gy[k] * val;
+    }
+    const T gc = static_cast<T>(g[c * g_stride]);
+    gx += gc * dx;
+    gy += gc * dy;
+  }
+}
+
+// target[c * plane + off_k] += w_k g[c * g_stride] for c < channels (the transposed sampling).
+template <typename scalar_t, typename T>
+inline void scatter_channels(T* target, const scalar_t* g, int64_t g_stride, int64_t channels, int64_t plane,
+                             const Taps<T>& t) {
+  if (t.n == 0) return;
+  if (t.n == 4) {  // all taps inside (unrolled)
+    for (int64_t c = 0; c < channels; ++c) {
+      const T gc = static_cast<T>(g[c * g_stride]);
+      T* tgt = target + c * plane;
+      tgt[t.off[0]] += gc * t.w[0];
+      tgt[t.off[1]] += gc * t.w[1];
+      tgt[t.off[2]] += gc * t.w[2];
+      tgt[t.off[3]] += gc * t.w[3];
+    }
+    return;
+  }
+  for (int64_t c = 0; c < channels; ++c) {
+    const T gc = static_cast<T>(g[c * g_stride]);
+    T* tgt = target + c * plane;
+    for (int k = 0; k < t.n; ++k) tgt[t.off[k]] += gc * t.w[k];
+  }
+}
+
+// Per-batch camera constants of the projection: K (row-major 3x3) and f_x * baseline.
+template <typename T>
+struct Camera {
+  T k[9];
+  T fxb;
+};
+
+// Reads K (B, 3, 3), contiguous, into per-batch cameras; checks f_x, f_y > 0 and det(K) != 0
+// (the reference's torch.linalg.solve fails on a singular K).
+template <typename scalar_t, typename T>
+std::vector<Camera<T>> load_cameras(const at::Tensor& K, double baseline) {
+  const int64_t batch = K.size(0);
+  const scalar_t* k = K.const_data_ptr<scalar_t>();
+  std::vector<Camera<T>> cams(static_cast<size_t>(batch));
+  for (int64_t b = 0; b < batch; ++b) {
+    const scalar_t* kb = k + b * 9;
+    TORCH_CHECK(kb[0] > 0 && kb[4] > 0,
+                "K must have positive focal lengths f_x = K[:, 0, 0] and f_y = K[:, 1, 1], got ", kb[0], " and ",
+                kb[4], " in batch element ", b);
+    double m[9];
+    for (int i = 0; i < 9; ++i) m[i] = static_cast<double>(kb[i]);
+    const double det = m[0] * (m[4] * m[8] - m[5] * m[7]) - m[1] * (m[3] * m[8] - m[5] * m[6]) +
+                       m[2] * (m[3] * m[7] - m[4] * m[6]);
+    TORCH_CHECK(std::isfinite(det) && det != 0.0, "K must be a finite invertible matrix, got det(K) = ", det,
+                " in batch element ", b);
+    Camera<T>& c = cams[static_cast<size_t>(b)];
+    for (int i = 0; i < 9; ++i) c.k[i] = static_cast<T>(kb[i]);
+    c.fxb = static_cast<T>(kb[0]) * static_cast<T>(baseline);
+  }
+  return cams;
+}
+
+// Intermediate values of one pixel's projection, kept for the chain rule.
+//   denom = d W + 1e-8; raw = f_x b / denom; Z = clamp(raw, min_depth, max_depth)
+//   q = K (Z K^-1 p~ + s) = Z p~ + K s     (K K^-1 = I, so no inverse is needed)
+//   zc = max(q_z, min_depth); coords = (q_x, q_y) / zc
+// depth_active / z_active: the clamp lets the gradient through (torch's clamp backward is
+// inclusive at both bounds; NaN compares false, so NaN passes no gradient through the clamp).
+template <typename T>
+struct Projected {
+  T x, y;
+  T denom, raw, z, qx, qy, qz, zc;
+  bool depth_active, z_active;
+};
+
+template <typename T>
+inline void project_pixel(T d, T s0, T s1, T s2, T u, T v, T width, const Camera<T>& cam, T min_depth, T max_depth,
+                          Projected<T>& p) {
+  p.denom = d * width + static_cast<T>(kDispEps);
+  const T raw = cam.fxb / p.denom;
+  p.raw = raw;
+  // clamp that keeps NaN (as torch.clamp does)
+  p.z = raw < min_depth ? min_depth : (raw > max_depth ? max_depth : raw);
+  p.depth_active = raw >= min_depth && raw <= max_depth;
+  const T* k = cam.k;
+  p.qx = p.z * u + (k[0] * s0 + k[1] * s1 + k[2] * s2);
+  p.qy = p.z * v + (k[3] * s0 + k[4] * s1 + k[5] * s2);
+  p.qz = p.z + (k[6] * s0 + k[7] * s1 + k[8] * s2);
+  p.zc = p.qz < min_depth ? min_depth : p.qz;
+  p.z_active = p.qz >= min_depth;
+  p.x = p.qx / p.zc;
+  p.y = p.qy / p.zc;
+}
+
+// Chain rule of project_pixel: from (dL/dx, dL/dy) to dL/dd and dL/ds.
+template <typename T>
+inline void project_pixel_backward(T gx, T gy, T u, T v, T width, const Camera<T>& cam, const Projected<T>& p, T& gd,
+                                   T& gs0, T& gs1, T& gs2) {
+  const T gqx = gx / p.zc;
+  const T gqy = gy / p.zc;
+  const T gqz = p.z_active ? -(gx * p.qx + gy * p.qy) / (p.zc * p.zc) : T(0);
+  const T* k = cam.k;
+  gs0 = k[0] * gqx + k[3] * gqy + k[6] * gqz;
+  gs1 = k[1] * gqx + k[4] * gqy + k[7] * gqz;
+  gs2 = k[2] * gqx + k[5] * gqy + k[8] * gqz;
+  const T gz = gqx * u + gqy * v + gqz;
+  const T graw = p.depth_active ? gz : T(0);
+  // torch's division backward: d(a / b)/db = -(a / b) / b, with a / b = raw
+  gd = -graw * (p.raw / p.denom) * width;
+}
+
+// Row grain for parallel_for over rows of `width` pixels (~4k pixels per task).
+inline int64_t row_grain(int64_t width) { return std::max<int64_t>(1, 4096 / std::max<int64_t>(1, width)); }
+
+// Deterministic scatter into out (batch, plane) with plane = C*H*W target elements per batch.
+//
+// The work is `batch` x `rows` source rows; body(b, row_begin, row_end, target) must add the
+// contributions of those rows of batch b into `target` (one batch plane, zeroed beforehand).
+// Work is cut into chunks (b, s), s < splits, each accumulating sequentially into its own plane:
+// out itself for s = 0, a scratch plane otherwise; the scratch planes are then added to out in
+// the order s = 1, 2, ... So the result depends only on `splits`, which depends only on the
+// thread count (1 when batch >= threads): bit-for-bit repeatable for a given thread count, and
+// independent of scheduling. Scratch memory is (splits - 1) * batch * plane elements, capped.
+template <typename T, typename Body>
+void deterministic_scatter(T* out, int64_t batch, int64_t rows, int64_t plane, const Body& body) {
+  if (batch == 0 || plane == 0) return;
+  const int64_t threads = at::in_parallel_region() ? 1 : std::max<int64_t>(1, at::get_num_threads());
+  int64_t splits = batch >= threads ? 1 : (threads + batch - 1) / batch;
+  splits = std::min<int64_t>(splits, std::max<int64_t>(1, rows));
+  constexpr int64_t kScratchBudget = int64_t(1) << 26;  // elements of scratch at most
+  splits = std::min<int64_t>(splits, std::max<int64_t>(1, kScratchBudget / std::max<int64_t>(1, batch * plane) + 1));
+  std::unique_ptr<T[]> scratch;
+  if (splits > 1) scratch.reset(new T[static_cast<size_t>((splits - 1) * batch * plane)]);
+  T* scratch_ptr = scratch.get();
+  at::parallel_for(0, batch * splits, 1, [&](int64_t begin, int64_t end) {
+    for (int64_t chunk = begin; chunk < end; ++chunk) {
+      const int64_t b = chunk / splits;
+      const int64_t s = chunk % splits;
+      T* target = s == 0 ? out + b * plane : scratch_ptr + ((s - 1) * batch + b) * plane;
+      std::fill(target, target + plane, T(0));
+      const int64_t r0 = rows * s / splits;
+      const int64_t r1 = rows * (s + 1) / splits;
+      if (r1 > r0) body(b, r0, r1, target);
+    }
+  });
+  if (splits > 1) {
+    const int64_t total = batch * plane;
+    at::parallel_for(0, total, 16384, [&](int64_t begin, int64_t end) {
+      for (int64_t s = 1; s < splits; ++s) {
+        const T* src = scratch_ptr + (s - 1) * total;
+        for (int64_t i = begin; i < end; ++i) out[i] += src[i];
+      }
+    });
+  }
+}
+
+}  // namespace warp
+}  // namespace raft_msf

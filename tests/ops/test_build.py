@@ -1,0 +1,58 @@
+"""The build: OpenMP really parallelises, and the loader refuses a mismatched torch."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+import raft_msf
+
+
+def test_parallel_for_uses_threads(num_threads):
+    if num_threads < 2:
+        pytest.skip("torch.get_num_threads() < 2 on this machine")
+    assert torch.ops.raft_msf._parallel_threads_used(1000) >= 2  # fails for a build without -fopenmp
+    torch.set_num_threads(1)
+    assert torch.ops.raft_msf._parallel_threads_used(1000) == 1
+
+
+def test_correlation_ops_registered():
+    for name in ("corr_pyramid", "_corr_pyramid_backward", "corr_lookup", "_corr_lookup_backward",
+                 "corr_lookup_alt", "_corr_lookup_alt_backward", "_corr_lookup_fused", "_corr_lookup_fused_backward"):
+        assert hasattr(torch.ops.raft_msf, name), name
+
+
+def test_loader_rejects_other_torch_version(tmp_path):
+    """A stale build (recorded torch version != running torch) raises an ImportError with the fix."""
+    import importlib.util
+
+    origin = Path(importlib.util.find_spec("raft_msf._C").origin)
+    stamp = origin.with_name("_C_torch_version.txt")
+    if not stamp.is_file():
+        pytest.skip("this build records no torch version")
+    code = (
+        "import sys, pathlib, torch\n"
+        "torch.__version__ = '0.0.0-fake'\n"
+        "try:\n"
+        "    import raft_msf\n"
+        "except ImportError as e:\n"
+        "    print('IMPORT_ERROR', e); sys.exit(0)\n"
+        "sys.exit(3)\n"
+    )
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert "built against torch" in res.stdout and "0.0.0-fake" in res.stdout
+    assert "pip install --no-build-isolation" in res.stdout
+
+
+@pytest.mark.slow
+def test_benchmark_quick_runs(tmp_path):
+    root = Path(raft_msf.__file__).resolve().parents[1]
+    res = subprocess.run(
+        [sys.executable, str(root / "benchmarks" / "corr_lookup.py"), "--quick", "--out", str(tmp_path / "r.json")],
+        capture_output=True, text=True, timeout=300, cwd=root,
+    )
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert (tmp_path / "r.json").is_file()
