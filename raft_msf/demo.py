@@ -59,6 +59,8 @@ class DemoConfig:
     num_sequences: int = 6
     frames_per_sequence: int = 12
     num_eval_pairs: int = 16
+    train_height: int = 96  # training resolution (the augmentation crops and resizes to it)
+    train_width: int = 320
     train_steps: int = 500
     batch_size: int = 2
     iters: int = 4
@@ -69,7 +71,7 @@ class DemoConfig:
     picture_pair: int = 0  # which evaluation pair the pictures show
 
     def __post_init__(self) -> None:
-        for name in ("height", "width"):
+        for name in ("height", "width", "train_height", "train_width"):
             value = getattr(self, name)
             if value < 64 or value % 8:
                 raise ValueError(f"demo {name} must be a multiple of 8 and >= 64, got {value}")
@@ -247,7 +249,7 @@ def run_demo(config: DemoConfig) -> Dict[str, Any]:
             f"data.root={data_dir / 'raw'}",
             "data.split_file=train_files.txt",
             f"model={config.model}",
-            f"augmentation.output_size=[{config.height}, {config.width}]",
+            f"augmentation.output_size=[{config.train_height}, {config.train_width}]",
             f"total_steps={config.train_steps}",
             f"checkpoint_every={config.train_steps}",
             f"optim.milestones=[{int(config.train_steps * 0.8)}]",
