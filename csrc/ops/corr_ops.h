@@ -48,6 +48,16 @@
 //   (d fmap1_cl, d fmap2_cl (empty list unless need_fmap2), d coords): the volume-free
 //   backward, work only inside the (K+1)^2 windows, no volume-sized gradient.
 //
+// _corr_block_backward(grads, coords, fmap1, fmap2, num_levels, radius, scale, need_fmap1,
+//                      need_fmap2) -> (Tensor, Tensor)
+//   CorrBlock's deferred backward: (grad_fmap1, grad_fmap2) of sum_t <grads[t],
+//   corr_lookup(corr_pyramid(fmap1, fmap2, num_levels, scale), coords[t], radius)>, T >= 0
+//   lookups, grads[t] (B, L*K*K, H1, W1) of any strides (expanded ones too). One pass over
+//   the query rows: per row and level the lookups' lattice gradients are summed in list order
+//   into a tile over the bounding box of the row's windows, then GEMV / rank-1 updates with
+//   the channels-last features; fmap2's side in one buffer per chunk (chunks = threads),
+//   reduced in chunk order. Zeros for a gradient not asked for.
+//
 // corr_lookup_alt(fmap1, fmap2, coords, num_levels, radius, scale) -> Tensor
 //   Same output as corr_lookup(corr_pyramid(fmap1, fmap2, num_levels, scale), coords, radius)
 //   with H1, W1 from fmap1, computed on the fly against average-pooled fmap2 levels

@@ -382,19 +382,124 @@ torch.library.register_autograd(
 # --------------------------------------------------------------------------------------------
 
 
+@torch.library.register_fake("raft_msf::_corr_block_backward")
+def _corr_block_backward_fake(grads, coords, fmap1, fmap2, num_levels, radius, scale, need1, need2):
+    return fmap1.new_empty(fmap1.shape), fmap2.new_empty(fmap2.shape)
+
+
+def _refuse_double_backward() -> None:
+    if torch.is_grad_enabled():  # backward(create_graph=True)
+        raise RuntimeError(
+            "CorrBlock's deferred backward (fused_backward=True) does not support double backward "
+            "(create_graph=True); no CorrBlock mode does"
+        )
+
+
+class _DeferredGrads:
+    """The lookups' output gradients of one CorrBlock, collected during one backward pass.
+
+    Each entry is (graph task id, grad, coords): grad is the tensor autograd handed to the
+    lookup's backward (kept by reference, never copied; autograd does not write into a tensor
+    someone else holds), coords the saved lookup centres.
+    """
+
+    __slots__ = ("entries",)
+
+    def __init__(self):
+        self.entries = []
+
+    def take(self, task_id: int):
+        """Entries of this backward pass; drops the rest (left by passes that never reached
+        the pyramid, e.g. ``torch.autograd.grad(out, coords)``)."""
+        mine = [(g, c) for t, g, c in self.entries if t == task_id]
+        self.entries = []
+        return mine
+
+
+class _BlockPyramidFn(torch.autograd.Function):
+    """CorrBlock's pyramid: the levels (no autograd) plus a 0-dim token that every lookup takes.
+
+    Autograd runs this backward only after the backwards of all lookups that consumed the
+    token in this pass; there the collected output gradients become the fmap gradients in
+    one pass (``_corr_block_backward``): no volume-sized gradient, no per-lookup fmap sums.
+    """
+
+    @staticmethod
+    def forward(ctx, fmap1, fmap2, num_levels, radius, scale, state):
+        levels = list(_ops.corr_pyramid(fmap1, fmap2, num_levels, scale))
+        ctx.mark_non_differentiable(*levels)
+        ctx.set_materialize_grads(False)
+        ctx.save_for_backward(fmap1, fmap2)
+        ctx.args = (num_levels, radius, scale)
+        ctx.state = state
+        return (fmap1.new_zeros(()), *levels)
+
+    @staticmethod
+    def backward(ctx, _token_grad, *_level_grads):
+        _refuse_double_backward()
+        fmap1, fmap2 = ctx.saved_tensors
+        num_levels, radius, scale = ctx.args
+        need1, need2 = bool(ctx.needs_input_grad[0]), bool(ctx.needs_input_grad[1])
+        entries = ctx.state.take(torch._C._current_graph_task_id())
+        if not entries or not (need1 or need2):
+            return None, None, None, None, None, None
+        g1, g2 = _ops._corr_block_backward(
+            [g for g, _ in entries], [c for _, c in entries], fmap1, fmap2, num_levels, radius, scale, need1, need2
+        )
+        return (g1 if need1 else None), (g2 if need2 else None), None, None, None, None
+
+
+class _BlockLookupFn(torch.autograd.Function):
+    """One CorrBlock lookup: forward from the pyramid; backward hands its output gradient to
+    the block (see :class:`_BlockPyramidFn`) and computes the coords gradient if asked."""
+
+    @staticmethod
+    def forward(ctx, token, coords, radius, state, *levels):
+        ctx.save_for_backward(coords, *levels)
+        ctx.radius = radius
+        ctx.state = state
+        return _ops.corr_lookup(list(levels), coords, radius)
+
+    @staticmethod
+    def backward(ctx, grad):
+        _refuse_double_backward()
+        coords, *levels = ctx.saved_tensors
+        need_token, need_coords = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
+        token_grad = None
+        if need_token:
+            ctx.state.entries.append((torch._C._current_graph_task_id(), grad, coords))
+            token_grad = grad.new_zeros(())
+        gc = None
+        if need_coords:
+            _, gc = _ops._corr_lookup_backward(grad, levels, coords, ctx.radius, False, True)
+        return (token_grad, gc, None, None) + (None,) * len(levels)
+
+
 class CorrBlock:
     """Drop-in for RAFT's ``CorrBlock``: all-pairs pyramid built once, looked up per iteration.
 
     Args:
         fmap1, fmap2: (Tensor[B, C, H1, W1]), (Tensor[B, C, H2, W2]) feature maps.
         num_levels: L (RAFT: 4); radius: r (RAFT: 4); scale: None means 1/sqrt(C).
-        fused_backward: True (the default) builds the pyramid without autograd and sends
-            every lookup's gradient straight to fmap1 and fmap2 (the volume-free backward:
-            work only inside the windows, no volume-sized gradient, no pyramid backward).
-            False keeps RAFT's graph: each lookup returns dense level gradients (filled only
-            inside its windows), autograd sums them and the pyramid backward turns them into
-            fmap gradients with one GEMM per level. Same gradients up to rounding; speed of
-            both in benchmarks/README.md. Double backward is not supported by either.
+        fused_backward: how the lookups' gradients reach fmap1 and fmap2 (same gradients up
+            to rounding; speed of each in benchmarks/README.md):
+
+            * ``True`` (the default): deferred one-pass backward. Each lookup's backward only
+              hands its output gradient to the block; once all lookups of the backward pass
+              are done, one kernel turns them all into fmap gradients, working only inside
+              the windows (per query row: the lookups' lattice gradients summed into a tile
+              over their bounding box, then GEMV/rank-1 updates against the channels-last
+              features). No volume-sized gradient, no per-lookup fmap gradients. Deterministic
+              for a given thread count.
+            * ``"per_lookup"``: the same volume-free backward run separately for every lookup
+              (autograd sums the per-lookup fmap gradients).
+            * ``False``: RAFT's graph: each lookup returns dense level gradients (filled only
+              inside its windows), autograd sums them and the pyramid backward turns them into
+              fmap gradients with one GEMM per level.
+
+            Double backward (``create_graph=True`` through a lookup) is not supported by any
+            mode. ``retain_graph=True`` and repeated backward passes work; coords that require
+            grad get their gradient in every mode.
 
     ``block(coords)`` with coords (Tensor[B, 2, H1, W1]) returns (Tensor[B, L*K*K, H1, W1]);
     ``block.out_channels`` is L*K*K; ``block.corr_pyramid`` holds the levels.
@@ -408,25 +513,35 @@ class CorrBlock:
         radius: int = 4,
         scale: Optional[float] = None,
         *,
-        fused_backward: bool = True,
+        fused_backward=True,
     ):
         _check_fmaps(fmap1, fmap2, num_levels)
         _check_int(radius, "radius", 0, _MAX_RADIUS)
+        if fused_backward not in (True, False, "per_lookup"):
+            raise ValueError(f"fused_backward must be True, False or 'per_lookup', got {fused_backward!r}")
         self.num_levels = num_levels
         self.radius = radius
         self.out_channels = num_levels * (2 * radius + 1) ** 2
         self.scale = _resolve_scale(scale, fmap1.shape[1])
         needs_grad = torch.is_grad_enabled() and (fmap1.requires_grad or fmap2.requires_grad)
-        self._fused = bool(fused_backward) and needs_grad and not use_reference(fmap1, fmap2)
+        mode = "dense" if fused_backward is False else ("per_lookup" if fused_backward == "per_lookup" else "deferred")
+        if not needs_grad or use_reference(fmap1, fmap2):
+            mode = "dense"
+        self._mode = mode
         self._batch_hw = (fmap1.shape[0], fmap1.shape[2], fmap1.shape[3])
-        if not self._fused:
+        if mode == "dense":
             self.corr_pyramid = corr_pyramid(fmap1, fmap2, num_levels, self.scale)
+            return
+        if mode == "deferred":
+            self._state = _DeferredGrads()
+            self._token, *levels = _BlockPyramidFn.apply(fmap1, fmap2, num_levels, radius, self.scale, self._state)
+            self.corr_pyramid = levels
             return
         with torch.no_grad():
             self.corr_pyramid = corr_pyramid(fmap1, fmap2, num_levels, self.scale)
-        # Differentiable channels-last operands of the volume-free backward, built once per
-        # block: autograd sums the lookups' gradients into them and runs the permutes and
-        # pools backward only once.
+        # Differentiable channels-last operands of the per-lookup volume-free backward, built
+        # once per block: autograd sums the lookups' gradients into them and runs the permutes
+        # and pools backward only once.
         b, c, h1, w1 = fmap1.shape
         self._fmap1_cl = (fmap1 * self.scale).reshape(b, c, h1 * w1).transpose(1, 2).contiguous()
         pooled, level = [], fmap2
@@ -437,11 +552,15 @@ class CorrBlock:
         self._fmap2_cl = pooled
 
     def __call__(self, coords: Tensor) -> Tensor:
-        if not self._fused or use_reference(coords):
+        if self._mode == "dense" or use_reference(coords):
             return corr_lookup(self.corr_pyramid, coords, self.radius)
         _check_pyramid(self.corr_pyramid, coords, self.radius)
         b, h1, w1 = self._batch_hw
         _check_coords(coords, b, h1, w1)
+        if self._mode == "deferred":
+            if not torch.is_grad_enabled():
+                return _ops.corr_lookup(self.corr_pyramid, coords, self.radius)
+            return _BlockLookupFn.apply(self._token, coords, self.radius, self._state, *self.corr_pyramid)
         return _ops._corr_lookup_fused(self.corr_pyramid, self._fmap1_cl, self._fmap2_cl, coords, self.radius)
 
 

@@ -20,7 +20,8 @@ def test_parallel_for_uses_threads(num_threads):
 
 def test_correlation_ops_registered():
     for name in ("corr_pyramid", "_corr_pyramid_backward", "corr_lookup", "_corr_lookup_backward",
-                 "corr_lookup_alt", "_corr_lookup_alt_backward", "_corr_lookup_fused", "_corr_lookup_fused_backward"):
+                 "corr_lookup_alt", "_corr_lookup_alt_backward", "_corr_lookup_fused", "_corr_lookup_fused_backward",
+                 "_corr_block_backward"):
         assert hasattr(torch.ops.raft_msf, name), name
 
 

@@ -186,7 +186,7 @@ class TestCorrLookup:
 
 
 class TestCorrBlock:
-    @pytest.mark.parametrize("fused", [False, True])
+    @pytest.mark.parametrize("fused", [False, True, "per_lookup"])
     def test_matches_raft(self, fused):
         f1 = torch.randn(2, 8, 6, 7, requires_grad=True)
         f2 = torch.randn(2, 8, 6, 7, requires_grad=True)
@@ -214,7 +214,7 @@ class TestCorrBlock:
     def test_fused_opcheck(self):
         f1 = torch.randn(1, 3, 3, 4, requires_grad=True)
         f2 = torch.randn(1, 3, 4, 4, requires_grad=True)
-        block = CorrBlock(f1, f2, 2, 1, fused_backward=True)
+        block = CorrBlock(f1, f2, 2, 1, fused_backward="per_lookup")
         coords = pixel_grid(1, 3, 4).requires_grad_()
         torch.library.opcheck(
             torch.ops.raft_msf._corr_lookup_fused,
@@ -222,12 +222,144 @@ class TestCorrBlock:
         )
 
     @pytest.mark.grad
-    def test_fused_gradcheck(self):
+    @pytest.mark.parametrize("fused", [True, "per_lookup"])
+    def test_fused_gradcheck(self, fused):
         f1 = torch.randn(1, 2, 2, 3, dtype=torch.float64, requires_grad=True)
         f2 = torch.randn(1, 2, 4, 4, dtype=torch.float64, requires_grad=True)
         coords = (pixel_grid(1, 2, 3, torch.float64) + 0.37).requires_grad_()
 
         def fn(a, b, c):
-            return CorrBlock(a, b, 2, 1, fused_backward=True)(c)
+            return CorrBlock(a, b, 2, 1, fused_backward=fused)(c)
 
         assert gradcheck64(fn, (f1, f2, coords))
+
+
+def _block_grads(f1, f2, coords_list, weights, levels=3, radius=2, **kw):
+    """fmap gradients of sum_t <weights[t], block(coords_list[t])> (weights may be expanded)."""
+    block = CorrBlock(f1, f2, levels, radius, **kw)
+    outs = [block(c) for c in coords_list]
+    return torch.autograd.grad(outs, (f1, f2), weights)
+
+
+class TestCorrBlockDeferred:
+    """The default (deferred one-pass) backward of CorrBlock."""
+
+    def _inputs(self, b=2, c=6, h1=5, w1=7, h2=9, w2=11, n=4, dtype=torch.float32, spread=3.0):
+        f1 = torch.randn(b, c, h1, w1, dtype=dtype, requires_grad=True)
+        f2 = torch.randn(b, c, h2, w2, dtype=dtype, requires_grad=True)
+        # different centres per lookup, some far outside the map
+        coords = [pixel_grid(b, h1, w1, dtype) + spread * (t + 1) * torch.randn(b, 2, h1, w1, dtype=dtype) for t in range(n)]
+        coords[-1].view(-1)[:3] = torch.tensor([float("nan"), 1e9, -40.0], dtype=dtype)
+        weights = [torch.randn(b, 3 * 25, h1, w1, dtype=dtype) for _ in range(n)]
+        return f1, f2, coords, weights
+
+    @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+    def test_matches_reference_several_lookups(self, dtype):
+        torch.manual_seed(0)
+        f1, f2, coords, weights = self._inputs(dtype=dtype)
+        with reference_mode():
+            ref = _block_grads(f1, f2, coords, weights)
+        got = _block_grads(f1, f2, coords, weights)
+        dense = _block_grads(f1, f2, coords, weights, fused_backward=False)
+        for a, r, d in zip(got, ref, dense):
+            assert_close(a, r, scale=10)
+            assert_close(d, r, scale=10)
+
+    def test_expanded_and_noncontiguous_grads(self):
+        torch.manual_seed(1)
+        f1, f2, coords, _ = self._inputs(n=3)
+        weights = [torch.ones(()).expand(2, 75, 5, 7), torch.randn(2, 5, 7, 75).permute(0, 3, 1, 2),
+                   torch.randn(2, 75, 5, 7)]
+        got = _block_grads(f1, f2, coords, weights)
+        ref = _block_grads(f1, f2, coords, [w.contiguous() for w in weights], fused_backward=False)
+        for a, r in zip(got, ref):
+            assert_close(a, r, scale=10)
+
+    def test_deterministic(self):
+        torch.manual_seed(2)
+        f1, f2, coords, weights = self._inputs(b=1, c=32, h1=12, w1=16, h2=12, w2=16)
+        first = _block_grads(f1, f2, coords, weights)
+        for _ in range(2):
+            again = _block_grads(f1, f2, coords, weights)
+            for a, b in zip(first, again):
+                assert torch.equal(a, b)
+
+    def test_loss_through_sum_and_unused_lookup(self):
+        torch.manual_seed(3)
+        f1, f2, coords, weights = self._inputs(n=3)
+        block = CorrBlock(f1, f2, 3, 2)
+        outs = [block(c) for c in coords]  # outs[1] is never used
+        (outs[0] * weights[0]).sum().add((outs[2] * weights[2]).sum()).backward()
+        got = (f1.grad.clone(), f2.grad.clone())
+        ref = _block_grads(f1, f2, [coords[0], coords[2]], [weights[0], weights[2]], fused_backward=False)
+        for a, r in zip(got, ref):
+            assert_close(a, r, scale=10)
+
+    def test_retain_graph_and_separate_passes(self):
+        torch.manual_seed(4)
+        f1, f2, coords, weights = self._inputs(n=2)
+        block = CorrBlock(f1, f2, 3, 2)
+        outs = [block(c) for c in coords]
+        loss0, loss1 = (outs[0] * weights[0]).sum(), (outs[1] * weights[1]).sum()
+        g_first = torch.autograd.grad(loss0, (f1, f2), retain_graph=True)
+        g_again = torch.autograd.grad(loss0, (f1, f2), retain_graph=True)
+        g_other = torch.autograd.grad(loss1, (f1, f2))
+        ref0 = _block_grads(f1, f2, coords[:1], weights[:1], fused_backward=False)
+        ref1 = _block_grads(f1, f2, coords[1:], weights[1:], fused_backward=False)
+        for a, b, r in zip(g_first, g_again, ref0):
+            assert torch.equal(a, b)
+            assert_close(a, r, scale=10)
+        for a, r in zip(g_other, ref1):
+            assert_close(a, r, scale=10)
+
+    def test_coords_grad_only_pass_leaves_no_stale_state(self):
+        torch.manual_seed(5)
+        f1, f2, coords, weights = self._inputs(n=2)
+        coords = [c.requires_grad_() for c in coords]
+        block = CorrBlock(f1, f2, 3, 2)
+        outs = [block(c) for c in coords]
+        loss = sum((o * w).sum() for o, w in zip(outs, weights))
+        gc = torch.autograd.grad(loss, coords, retain_graph=True)  # never reaches the pyramid
+        with reference_mode():
+            rblock = CorrBlock(f1, f2, 3, 2)
+            routs = [rblock(c) for c in coords]
+            rloss = sum((o * w).sum() for o, w in zip(routs, weights))
+            rgc = torch.autograd.grad(rloss, coords)
+        for a, r in zip(gc, rgc):
+            assert_close(a, r, scale=10)
+        got = torch.autograd.grad(loss, (f1, f2))  # must not also count the first pass
+        ref = _block_grads(f1, f2, coords, weights, fused_backward=False)
+        for a, r in zip(got, ref):
+            assert_close(a, r, scale=10)
+
+    def test_only_one_map_requires_grad(self):
+        torch.manual_seed(6)
+        f1, f2, coords, weights = self._inputs(n=2)
+        for which in (0, 1):
+            a = f1.detach().requires_grad_(which == 0)
+            b = f2.detach().requires_grad_(which == 1)
+            target = a if which == 0 else b
+            block = CorrBlock(a, b, 3, 2)
+            (g,) = torch.autograd.grad([block(c) for c in coords], (target,), weights)
+            rblock = CorrBlock(a, b, 3, 2, fused_backward=False)
+            (r,) = torch.autograd.grad([rblock(c) for c in coords], (target,), weights)
+            assert_close(g, r, scale=10)
+
+    def test_double_backward_refused(self):
+        f1, f2, coords, weights = self._inputs(n=1)
+        out = CorrBlock(f1, f2, 3, 2)(coords[0])
+        with pytest.raises(RuntimeError, match="double backward"):
+            torch.autograd.grad((out * weights[0]).sum(), (f1, f2), create_graph=True)
+
+    def test_bad_mode(self):
+        f1, f2, _, _ = self._inputs(n=1)
+        with pytest.raises(ValueError, match="fused_backward"):
+            CorrBlock(f1, f2, 3, 2, fused_backward="sparse")
+
+    def test_backward_op_fake(self):
+        f1, f2, coords, weights = self._inputs(n=2)
+        torch.library.opcheck(
+            torch.ops.raft_msf._corr_block_backward,
+            (weights, coords, f1.detach(), f2.detach(), 3, 2, 0.25, True, True),
+            test_utils=("test_schema", "test_faketensor"),
+        )

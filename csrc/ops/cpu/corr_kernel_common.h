@@ -18,6 +18,10 @@
 #include <cstdint>
 #include <vector>
 
+#if defined(__linux__)
+#include <sys/mman.h>
+#endif
+
 #if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__) && defined(__linux__)
 // Runtime-dispatched clones of the hot vector loops (no -march flag is needed, so the
 // library stays portable to any x86-64).
@@ -190,6 +194,39 @@ inline void unpool_add(at::Tensor& grad_fmap2, const at::Tensor& grad_pooled, in
   const int64_t B = grad_pooled.size(0), C = grad_pooled.size(1), h = grad_pooled.size(2), w = grad_pooled.size(3);
   at::Tensor up = grad_pooled.reshape({B, C, h, 1, w, 1}).expand({B, C, h, s, w, s}).reshape({B, C, h * s, w * s});
   grad_fmap2.narrow(2, 0, h * s).narrow(3, 0, w * s).add_(up, 1.0 / static_cast<double>(s * s));
+}
+
+
+// Channels-last pooled levels of fmap2: (B, h_l, w_l, C) contiguous.
+inline std::vector<at::Tensor> pooled_channels_last(const at::Tensor& fmap2, int64_t num_levels) {
+  std::vector<at::Tensor> out;
+  for (const auto& t : pooled_levels(fmap2, num_levels)) out.push_back(t.permute({0, 2, 3, 1}).contiguous());
+  return out;
+}
+
+// scale * fmap1 as (B, H1*W1, C) contiguous, in one pass and one new buffer (never aliasing fmap1).
+inline at::Tensor scaled_channels_last(const at::Tensor& fmap1, double scale) {
+  at::Tensor view = fmap1.reshape({fmap1.size(0), fmap1.size(1), fmap1.size(2) * fmap1.size(3)}).transpose(1, 2);
+  at::Tensor out = at::empty(view.sizes(), fmap1.options());
+  at::mul_out(out, view, at::scalar_tensor(scale, fmap1.options()));
+  return out;
+}
+
+
+// at::empty for big outputs (the pyramid levels, dense level gradients): asks Linux for
+// transparent huge pages on the 2 MiB-aligned interior before the first touch, so a fresh
+// mapping costs one page fault per 2 MiB instead of per 4 KiB (THP in "madvise" mode, the
+// common default; a no-op elsewhere and on memory the allocator reuses).
+inline at::Tensor empty_big(at::IntArrayRef sizes, const at::TensorOptions& options) {
+  at::Tensor t = at::empty(sizes, options);
+#if defined(__linux__) && defined(MADV_HUGEPAGE)
+  const uintptr_t huge = uintptr_t(1) << 21;
+  const uintptr_t begin = reinterpret_cast<uintptr_t>(t.data_ptr());
+  const uintptr_t end = begin + static_cast<uintptr_t>(t.nbytes());
+  const uintptr_t lo = (begin + huge - 1) & ~(huge - 1), hi = end & ~(huge - 1);
+  if (t.nbytes() >= (size_t(8) << 20) && hi > lo) madvise(reinterpret_cast<void*>(lo), hi - lo, MADV_HUGEPAGE);
+#endif
+  return t;
 }
 
 }  // namespace corr

@@ -48,20 +48,8 @@ void check_alt_args(const at::Tensor& fmap1, const at::Tensor& fmap2, const at::
               int64_t(1) << (num_levels - 1));
 }
 
-// Channels-last pooled levels of fmap2: (B, h_l, w_l, C) contiguous.
-std::vector<at::Tensor> pooled_channels_last(const at::Tensor& fmap2, int64_t num_levels) {
-  std::vector<at::Tensor> out;
-  for (const auto& t : corr::pooled_levels(fmap2, num_levels)) out.push_back(t.permute({0, 2, 3, 1}).contiguous());
-  return out;
-}
-
-// scale * fmap1 as (B, H1*W1, C) contiguous, in one pass and one new buffer (never aliasing fmap1).
-at::Tensor scaled_channels_last(const at::Tensor& fmap1, double scale) {
-  at::Tensor view = fmap1.reshape({fmap1.size(0), fmap1.size(1), fmap1.size(2) * fmap1.size(3)}).transpose(1, 2);
-  at::Tensor out = at::empty(view.sizes(), fmap1.options());
-  at::mul_out(out, view, at::scalar_tensor(scale, fmap1.options()));
-  return out;
-}
+using corr::pooled_channels_last;
+using corr::scaled_channels_last;
 
 template <typename scalar_t>
 struct Levels {

@@ -51,9 +51,36 @@ void lookup_forward_impl(const std::vector<const scalar_t*>& levels, const std::
   const int64_t K = 2 * radius + 1, K1 = K + 1, KK = K * K;
   const int64_t N = B * HW1;
   const int64_t grain = std::max<int64_t>(1, 2048 / (L * K1 * K1));
+  // Prefetch of the next query's window rows (its pyramid rows are far from this query's).
+  auto prefetch = [&](int64_t n) {
+#if defined(__GNUC__)
+    const int64_t b = n / HW1, p = n - b * HW1;
+    const acc_t x = static_cast<acc_t>(coords[(2 * b) * HW1 + p]);
+    const acc_t y = static_cast<acc_t>(coords[(2 * b + 1) * HW1 + p]);
+    for (int64_t l = 0; l < L; ++l) {
+      const int64_t h = hs[l], w = ws[l];
+      const acc_t inv = acc_t(1) / static_cast<acc_t>(int64_t(1) << l);
+      const auto win = corr::make_window<acc_t>(x * inv, y * inv, h, w, radius);
+      if (!win.active) continue;
+      int64_t ilo, ihi, jlo, jhi;
+      corr::lattice_range(win.x0, w, K1, ilo, ihi);
+      corr::lattice_range(win.y0, h, K1, jlo, jhi);
+      if (ilo >= ihi) continue;
+      const scalar_t* row = levels[l] + n * h * w + win.x0;
+      for (int64_t j = jlo; j < jhi; ++j) {
+        const scalar_t* r = row + (win.y0 + j) * w;
+        __builtin_prefetch(r + ilo);
+        __builtin_prefetch(r + ihi - 1);
+      }
+    }
+#else
+    (void)n;
+#endif
+  };
   at::parallel_for(0, N, grain, [&](int64_t begin, int64_t end) {
     std::vector<acc_t> v(K1 * K1);
     for (int64_t n = begin; n < end; ++n) {
+      if (n + 1 < end) prefetch(n + 1);
       const int64_t b = n / HW1, p = n - b * HW1;
       const acc_t x = static_cast<acc_t>(coords[(2 * b) * HW1 + p]);
       const acc_t y = static_cast<acc_t>(coords[(2 * b + 1) * HW1 + p]);
@@ -67,14 +94,22 @@ void lookup_forward_impl(const std::vector<const scalar_t*>& levels, const std::
           for (int64_t c = 0; c < KK; ++c) o[c * HW1] = scalar_t(0);
           continue;
         }
-        std::fill(v.begin(), v.end(), acc_t(0));
-        int64_t ilo, ihi, jlo, jhi;
-        corr::lattice_range(win.x0, w, K1, ilo, ihi);
-        corr::lattice_range(win.y0, h, K1, jlo, jhi);
         const scalar_t* row = levels[l] + n * h * w;
-        for (int64_t i = ilo; i < ihi; ++i) {
-          const scalar_t* col = row + (win.x0 + i);
-          for (int64_t j = jlo; j < jhi; ++j) v[i * K1 + j] = static_cast<acc_t>(col[(win.y0 + j) * w]);
+        if (win.x0 >= 0 && win.y0 >= 0 && win.x0 + K1 <= w && win.y0 + K1 <= h) {
+          // interior: the whole lattice is inside, no bounds, rows read contiguously
+          for (int64_t j = 0; j < K1; ++j) {
+            const scalar_t* r = row + (win.y0 + j) * w + win.x0;
+            for (int64_t i = 0; i < K1; ++i) v[i * K1 + j] = static_cast<acc_t>(r[i]);
+          }
+        } else {
+          std::fill(v.begin(), v.end(), acc_t(0));
+          int64_t ilo, ihi, jlo, jhi;
+          corr::lattice_range(win.x0, w, K1, ilo, ihi);
+          corr::lattice_range(win.y0, h, K1, jlo, jhi);
+          for (int64_t j = jlo; j < jhi; ++j) {
+            const scalar_t* r = row + (win.y0 + j) * w + win.x0;
+            for (int64_t i = ilo; i < ihi; ++i) v[i * K1 + j] = static_cast<acc_t>(r[i]);
+          }
         }
         corr::combine_window(v.data(), win, K, o, HW1);
       }
@@ -178,7 +213,7 @@ std::tuple<std::vector<at::Tensor>, at::Tensor> corr_lookup_backward_cpu(const a
   RAFT_MSF_CHECK_SAME_DTYPE(grad_in, coords_in, "grad", "coords");
   std::vector<at::Tensor> glevels;
   if (need_pyramid)
-    for (const auto& t : pyramid) glevels.push_back(at::empty(t.sizes(), t.options()));
+    for (const auto& t : pyramid) glevels.push_back(corr::empty_big(t.sizes(), t.options()));
   at::Tensor gcoords = need_coords ? at::empty_like(coords_in, at::MemoryFormat::Contiguous) : at::zeros_like(coords_in, at::MemoryFormat::Contiguous);
   if (B * H1 * W1 == 0 || (!need_pyramid && !need_coords)) return {glevels, gcoords};
   at::Tensor coords = coords_in.contiguous();

@@ -1,14 +1,17 @@
 // CPU kernels of corr_pyramid and _corr_pyramid_backward (contracts: ../corr_ops.h).
 //
-// Forward: one batched GEMM (MKL) of the pre-scaled fmap1 with fmap2 writes level 0 in place,
-// then one fused loop per query row pools it into all coarser levels while the row is in cache.
+// Forward: blocks of query rows in parallel; per block one single-threaded GEMM (MKL, scale as
+// alpha) writes level 0 in place and the block is pooled into all coarser levels right away,
+// while it is still in cache.
 // Backward: by linearity level l = scale * fmap1^T pool_l(fmap2), so each level's gradient
 // goes through one GEMM of its own size; no level-0-sized gradient is ever formed.
 #include <ATen/ATen.h>
 #include <ATen/Dispatch.h>
 #include <ATen/OpMathType.h>
 #include <ATen/Parallel.h>
+#include <ATen/ThreadLocalState.h>
 #include <torch/library.h>
+
 
 #include "corr_kernel_common.h"
 #include "checks.h"
@@ -73,17 +76,37 @@ std::vector<at::Tensor> corr_pyramid_cpu(const at::Tensor& fmap1, const at::Tens
     out.push_back(at::empty({N, hs.back(), ws.back()}, fmap1.options()));
   }
   if (N == 0) return out;
-  // level 0 = (scale * fmap1)^T fmap2, written straight into its final buffer.
-  at::Tensor f1 = (fmap1 * scale).reshape({B, C, H1 * W1}).transpose(1, 2);
+  // level 0 = scale * fmap1^T fmap2, one GEMM per block of query rows written straight into
+  // its final buffer (scale folded in as alpha, fmap1 read through a transposed view: no copy),
+  // each block pooled into all coarser levels right away, while it is still in cache. Blocks
+  // run in parallel, one single-threaded GEMM each (MKL runs sequentially inside a parallel
+  // region).
+  // Level-0 block = alpha * A F2 with A[r][c] = fmap1[b, c, r0 + r];
+  // A is a transposed view of fmap1 (no copy). The worker threads run the caller's
+  // thread-local state (dispatch keys, grad and inference mode) for their at::addmm_out.
+  at::Tensor f1 = fmap1.reshape({B, C, H1 * W1});
   at::Tensor f2 = fmap2.reshape({B, C, H2 * W2});
-  at::Tensor level0 = out[0].view({B, H1 * W1, H2 * W2});
-  at::bmm_out(level0, f1, f2);
-  if (num_levels == 1) return out;
+  const at::ThreadLocalState tls;
+  const int64_t HW1 = H1 * W1, HW2 = H2 * W2;
+  // Blocks of ~4 MiB of level 0 (64..256 rows): measured at the KITTI grid (1 thread, CPU
+  // time) 17-row blocks cost +50 % over the plain GEMM, 128-512 rows +5..10 %.
+  const int64_t rows = std::min<int64_t>(
+      HW1, std::max<int64_t>(64, std::min<int64_t>(256, (int64_t(4) << 20) /
+                                                             std::max<int64_t>(1, HW2 * (int64_t)fmap1.element_size()))));
+  const int64_t per_b = (HW1 + rows - 1) / rows;
   AT_DISPATCH_FLOATING_TYPES(fmap1.scalar_type(), "corr_pyramid_cpu", [&] {
     std::vector<scalar_t*> ptrs;
     for (auto& t : out) ptrs.push_back(t.mutable_data_ptr<scalar_t>());
-    const int64_t grain = std::max<int64_t>(1, at::internal::GRAIN_SIZE / std::max<int64_t>(1, H2 * W2));
-    at::parallel_for(0, N, grain, [&](int64_t begin, int64_t end) { pool_rows<scalar_t>(ptrs, hs, ws, begin, end); });
+    at::parallel_for(0, B * per_b, 1, [&](int64_t kb, int64_t ke) {
+      at::ThreadLocalStateGuard guard(tls);
+      for (int64_t k = kb; k < ke; ++k) {
+        const int64_t b = k / per_b, r0 = (k - b * per_b) * rows, r1 = std::min(HW1, r0 + rows);
+        at::Tensor dst = out[0].view({B, HW1, HW2}).select(0, b).narrow(0, r0, r1 - r0);
+        at::Tensor a = f1.select(0, b).narrow(1, r0, r1 - r0).t();
+        at::addmm_out(dst, dst, a, f2.select(0, b), /*beta=*/0, /*alpha=*/scale);
+        if (num_levels > 1) pool_rows<scalar_t>(ptrs, hs, ws, b * HW1 + r0, b * HW1 + r1);
+      }
+    });
   });
   return out;
 }
