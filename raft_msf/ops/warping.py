@@ -15,7 +15,8 @@ differentiated by torch autograd. Kernel gradients are first order only: a doubl
 
 Determinism: forward passes and the gradients owned by one output pixel are computed pixel by pixel.
 The scatters (the image gradient of sampling / warping, the splat forward) accumulate per chunk and
-add the chunks in a fixed order, so they are bit-for-bit repeatable for a given
+add the chunks in a fixed order (each chunk's scratch plane is zeroed and added only over the
+rows its points can touch), so they are bit-for-bit repeatable for a given
 ``torch.get_num_threads()``; with a batch at least as large as the thread count there is one chunk
 per batch element and the result does not depend on the thread count at all.
 """

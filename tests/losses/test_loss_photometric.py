@@ -69,3 +69,37 @@ def test_bad_ssim_weight_raises():
     x, y = _images()
     with pytest.raises(ValueError, match="ssim_weight"):
         photometric_distance(x, y, ssim_weight=1.5)
+
+
+def _ssim_term_avg_pool(x, y):
+    """The avg_pool2d formulation (Self-Mono-SF / MonoDepth _SSIM) that ssim_term must reproduce."""
+    import torch.nn.functional as F
+
+    from raft_msf.losses.photometric import SSIM_C2
+
+    def pool(t):
+        return F.avg_pool2d(t, 3, stride=1)
+
+    mu_x, mu_y = pool(x), pool(y)
+    sigma_x = pool(x * x) - mu_x * mu_x
+    sigma_y = pool(y * y) - mu_y * mu_y
+    sigma_xy = pool(x * y) - mu_x * mu_y
+    num = (2 * mu_x * mu_y + SSIM_C1) * (2 * sigma_xy + SSIM_C2)
+    den = (mu_x * mu_x + mu_y * mu_y + SSIM_C1) * (sigma_x + sigma_y + SSIM_C2)
+    return F.pad(((1 - num / den) / 2).clamp(0, 1), (1, 1, 1, 1))
+
+
+@pytest.mark.parametrize("dtype, tol", [(torch.float64, 1e-12), (torch.float32, 2e-5)])
+@pytest.mark.parametrize("shape", [(2, 3, 12, 16), (1, 6, 3, 3), (1, 1, 5, 40)])
+def test_ssim_term_matches_avg_pool_formulation_values_and_gradients(dtype, tol, shape):
+    x, y = _images(seed=3, shape=shape, dtype=dtype)
+    x.requires_grad_(True)
+    y.requires_grad_(True)
+    weights = torch.rand(shape, generator=torch.Generator().manual_seed(4), dtype=dtype)
+    ours = ssim_term(x, y)
+    expected = _ssim_term_avg_pool(x, y)
+    assert torch.allclose(ours, expected, rtol=0, atol=tol)
+    grads = torch.autograd.grad((ours * weights).sum(), (x, y))
+    expected_grads = torch.autograd.grad((expected * weights).sum(), (x, y))
+    for g, e in zip(grads, expected_grads):
+        assert torch.allclose(g, e, rtol=1e-4 if dtype == torch.float32 else 1e-9, atol=tol * 10)

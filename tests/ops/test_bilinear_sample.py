@@ -209,3 +209,47 @@ def test_fuzz_against_reference(b, c, h, w, ho, wo, seed, special, double):
     (rs, rm), (rgi, rgc) = grads(reference.bilinear_sample, [image, coords], seed)
     for a, r in ((s, rs), (m, rm), (gi, rgi), (gc, rgc)):
         torch.testing.assert_close(a, r, **TOL[dtype])
+
+
+def _with_threads(n, fn):
+    previous = torch.get_num_threads()
+    try:
+        torch.set_num_threads(n)
+        return fn()
+    finally:
+        torch.set_num_threads(previous)
+
+
+@pytest.mark.parametrize("threads", [1, 2, 4])
+@pytest.mark.parametrize("channels", [1, 6])
+@pytest.mark.parametrize("spread", ["local", "far", "special", "nan_rows"])
+@pytest.mark.parametrize("channels_last", [False, True])
+def test_split_scatter_row_spans_against_reference(threads, channels, spread, channels_last):
+    """B < threads splits the image-gradient scatter into chunks that zero and add only the rows they
+    can touch: points near their own row (narrow spans), all over the map (wide spans), and NaN / Inf /
+    huge points (no rows or clamped ones); channels-last inputs take the same path."""
+    b, h, w = 1, 17, 23
+    image = make_image(b, channels, h, w, torch.float64, seed=7)
+    g = torch.Generator().manual_seed(8)
+    grid_y, grid_x = torch.meshgrid(torch.arange(h, dtype=torch.float64), torch.arange(w, dtype=torch.float64),
+                                    indexing="ij")
+    coords = torch.stack([grid_x, grid_y]).unsqueeze(0) + 1.5 * torch.randn(b, 2, h, w, generator=g, dtype=torch.float64)
+    if spread == "far":
+        coords = make_coords(b, h, w, h, w, torch.float64, seed=9)
+    elif spread == "special":
+        flat = coords.view(-1)
+        idx = torch.randperm(flat.numel(), generator=g)[: flat.numel() // 4]
+        flat[idx] = torch.tensor(SPECIALS, dtype=torch.float64).repeat(idx.numel() // len(SPECIALS) + 1)[: idx.numel()]
+    elif spread == "nan_rows":  # a chunk whose points touch no row must still write its coords gradient
+        coords[:, 1, h // 3:] = float("nan")
+    if channels_last:
+        image = image.contiguous(memory_format=torch.channels_last)
+        coords = coords.contiguous(memory_format=torch.channels_last)
+    (s, m), (gi, gc) = _with_threads(threads, lambda: grads(bilinear_sample, [image, coords]))
+    (rs, rm), (rgi, rgc) = grads(reference.bilinear_sample, [image, coords])
+    torch.testing.assert_close(s, rs, **TOL[torch.float64])
+    assert torch.equal(m, rm)
+    torch.testing.assert_close(gi, rgi, **TOL[torch.float64])
+    torch.testing.assert_close(gc, rgc, **TOL[torch.float64])
+    (_, _), (gi2, gc2) = _with_threads(threads, lambda: grads(bilinear_sample, [image, coords]))
+    assert torch.equal(gi, gi2) and torch.equal(gc, gc2)

@@ -212,3 +212,25 @@ def test_fuzz_against_reference(b, c, h, w, seed, scale, special, double, with_v
     torch.testing.assert_close(out, ref, **TOL[dtype])
     for a, r in zip(got, expected):
         torch.testing.assert_close(a, r, **TOL[dtype])
+
+
+@pytest.mark.parametrize("threads", [1, 2, 4])
+@pytest.mark.parametrize("channels", [None, 1, 6])
+@pytest.mark.parametrize("scale", [1.0, 40.0])
+def test_split_scatter_row_spans_against_reference(threads, channels, scale):
+    """B = 1 < threads: the splat's chunks zero and add only the rows they can touch (narrow spans
+    for small flow, wide ones for large flow, non-finite vectors touch none)."""
+    b, h, w = 1, 19, 21
+    flow = make_flow(b, h, w, torch.float64, seed=3, scale=scale)
+    n = flow.view(-1)[::7].numel()
+    flow.view(-1)[::7] = torch.tensor(SPECIALS, dtype=torch.float64).repeat(n // len(SPECIALS) + 1)[:n]
+    values = None if channels is None else make_values(b, channels, h, w, torch.float64, seed=4)
+    previous = torch.get_num_threads()
+    try:
+        torch.set_num_threads(threads)
+        out = forward_splat(flow, values)
+        again = forward_splat(flow, values)
+    finally:
+        torch.set_num_threads(previous)
+    torch.testing.assert_close(out, reference.forward_splat(flow, values), **TOL[torch.float64])
+    assert torch.equal(out, again)

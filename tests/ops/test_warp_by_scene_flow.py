@@ -222,3 +222,35 @@ def test_fuzz_against_reference(b, c, h, w, seed, sf_scale, special):
     near = lambda v, edge: (v - edge).abs() < 1e-6  # noqa: E731
     border = near(x, 0) | near(x, w - 1) | near(y, 0) | near(y, h - 1)
     torch.testing.assert_close(mask[~border], ref_mask[~border], rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("threads", [1, 2, 4])
+@pytest.mark.parametrize("channels", [1, 6])
+@pytest.mark.parametrize("sf_scale", [0.05, 2.0, "off_map_rows"])
+@pytest.mark.parametrize("channels_last", [False, True])
+def test_split_scatter_row_spans_against_reference(threads, channels, sf_scale, channels_last):
+    """B = 1 < threads splits the image-gradient scatter into chunks that zero and add only the map
+    rows they can touch (narrow for small scene flow, wide for large); image of another size than
+    the grid; channels-last inputs; all gradients against the reference, repeatable."""
+    image, disp, sf, K = scene(1, channels, 15, 22, torch.float64, seed=21,
+                               sf_scale=0.05 if sf_scale == "off_map_rows" else sf_scale)
+    if sf_scale == "off_map_rows":  # rows whose points all leave the map: no tap, owned gradients still written
+        sf[:, 0, 5:] = 50.0
+    image = torch.randn(1, channels, 13, 25, generator=torch.Generator().manual_seed(22), dtype=torch.float64)
+    if channels_last:
+        image, disp, sf = (t.contiguous(memory_format=torch.channels_last) for t in (image, disp, sf))
+    fn = lambda i, d, s: warp_by_scene_flow(i, d, s, K)  # noqa: E731
+    ref = lambda i, d, s: reference.warp_by_scene_flow(i, d, s, K)  # noqa: E731
+    previous = torch.get_num_threads()
+    try:
+        torch.set_num_threads(threads)
+        (w, m), got = grads(fn, [image, disp, sf])
+        (_, _), again = grads(fn, [image, disp, sf])
+    finally:
+        torch.set_num_threads(previous)
+    (rw, rm), expected = grads(ref, [image, disp, sf])
+    torch.testing.assert_close(w, rw, **TOL[torch.float64])
+    assert torch.equal(m, rm)
+    for a, e in zip(got, expected):
+        torch.testing.assert_close(a, e, **TOL[torch.float64])
+    assert all(torch.equal(a, b) for a, b in zip(got, again))

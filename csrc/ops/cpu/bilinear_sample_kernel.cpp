@@ -8,13 +8,12 @@
 
 #include <optional>
 #include <tuple>
+#include <vector>
 
 #include "ops/cpu/warp_common.h"
 
 namespace raft_msf {
 namespace {
-
-using warp::Taps;
 
 void check_coords(const at::Tensor& coords, int64_t batch, const char* batch_name) {
   RAFT_MSF_CHECK_DIM(coords, 4, "coords", "(B, 2, Ho, Wo)");
@@ -36,6 +35,7 @@ void sample_forward_impl(const at::Tensor& image, const at::Tensor& coords, at::
   scalar_t* out_ptr = samples.mutable_data_ptr<scalar_t>();
   scalar_t* mask_ptr = mask.mutable_data_ptr<scalar_t>();
   at::parallel_for(0, batch * out_h, warp::row_grain(out_w), [&](int64_t begin, int64_t end) {
+    warp::RowTaps<T> taps(height, width, out_w);
     for (int64_t row = begin; row < end; ++row) {
       const int64_t b = row / out_h;
       const int64_t v = row % out_h;
@@ -44,13 +44,13 @@ void sample_forward_impl(const at::Tensor& image, const at::Tensor& coords, at::
       const scalar_t* img = img_ptr + b * channels * plane;
       scalar_t* out = out_ptr + b * channels * out_plane + v * out_w;
       scalar_t* msk = mask_ptr + b * out_plane + v * out_w;
+      // taps (and mask) of the row once, then the channels plane by plane
       for (int64_t u = 0; u < out_w; ++u) {
         const T x = static_cast<T>(xs[u]), y = static_cast<T>(ys[u]);
-        Taps<T> t;
-        warp::compute_taps<T>(x, y, height, width, t);
-        warp::sample_channels<scalar_t, T>(img, channels, plane, t, out + u, out_plane);
+        taps.set(u, x, y);
         msk[u] = warp::inside_map<T>(x, y, height, width) ? scalar_t(1) : scalar_t(0);
       }
+      for (int64_t c = 0; c < channels; ++c) taps.sample(img + c * plane, out + c * out_plane);
     }
   });
 }
@@ -86,39 +86,50 @@ void sample_backward_impl(const at::Tensor& grad, const at::Tensor* image, const
   const scalar_t* img_ptr = image ? image->const_data_ptr<scalar_t>() : nullptr;
   scalar_t* gxy_ptr = grad_coords ? grad_coords->mutable_data_ptr<scalar_t>() : nullptr;
 
-  // Rows [r0, r1) of batch b: the coords gradient (owned), then, with target, the image-gradient
-  // scatter, in two passes per row so that each touches few memory streams.
+  // Rows [r0, r1) of batch b: the taps of each row once, then channel plane by channel plane the
+  // coords gradient (owned) and, with target, the image-gradient scatter.
   auto rows = [&](int64_t b, int64_t r0, int64_t r1, T* target) {
+    warp::RowTaps<T> taps(height, width, out_w);
+    std::vector<T> acc(static_cast<size_t>(gxy_ptr ? 2 * out_w : 0));
+    T* ax = acc.data();
+    T* ay = ax + (gxy_ptr ? out_w : 0);
+    const scalar_t* img = img_ptr ? img_ptr + b * channels * plane : nullptr;
     for (int64_t v = r0; v < r1; ++v) {
       const scalar_t* xs = xy_ptr + b * 2 * out_plane + v * out_w;
       const scalar_t* ys = xs + out_plane;
       const scalar_t* g = g_ptr + b * channels * out_plane + v * out_w;
+      for (int64_t u = 0; u < out_w; ++u) taps.set(u, static_cast<T>(xs[u]), static_cast<T>(ys[u]));
       if (gxy_ptr) {
+        std::fill(acc.begin(), acc.end(), T(0));
+        for (int64_t c = 0; c < channels; ++c) taps.accumulate_coords_grad(img + c * plane, g + c * out_plane, ax, ay);
+        scalar_t* gx = gxy_ptr + b * 2 * out_plane + v * out_w;
+        scalar_t* gy = gx + out_plane;
         for (int64_t u = 0; u < out_w; ++u) {
-          Taps<T> t;
-          warp::compute_taps<T>(static_cast<T>(xs[u]), static_cast<T>(ys[u]), height, width, t);
-          T gx, gy;
-          warp::sample_coords_grad<scalar_t, T>(img_ptr + b * channels * plane, g + u, out_plane, channels, plane, t,
-                                                gx, gy);
-          scalar_t* gxy = gxy_ptr + b * 2 * out_plane + v * out_w + u;
-          gxy[0] = static_cast<scalar_t>(gx);
-          gxy[out_plane] = static_cast<scalar_t>(gy);
+          gx[u] = static_cast<scalar_t>(ax[u]);
+          gy[u] = static_cast<scalar_t>(ay[u]);
         }
       }
       if (target) {
-        for (int64_t u = 0; u < out_w; ++u) {
-          Taps<T> t;
-          warp::compute_taps<T>(static_cast<T>(xs[u]), static_cast<T>(ys[u]), height, width, t);
-          warp::scatter_channels<scalar_t, T>(target, g + u, out_plane, channels, plane, t);
-        }
+        for (int64_t c = 0; c < channels; ++c) taps.scatter(target + c * plane, g + c * out_plane);
       }
     }
   };
   if (grad_image) {
-    warp::deterministic_scatter<T>(grad_image->mutable_data_ptr<scalar_t>(), batch, out_h, channels * plane, rows);
+    auto bounds = [&](int64_t b, int64_t r0, int64_t r1, int64_t& lo, int64_t& hi) {
+      for (int64_t v = r0; v < r1; ++v) {
+        const scalar_t* ys = xy_ptr + b * 2 * out_plane + out_plane + v * out_w;
+        for (int64_t u = 0; u < out_w; ++u) warp::tap_row_span<T>(static_cast<T>(ys[u]), height, lo, hi);
+      }
+    };
+    warp::deterministic_scatter<T>(grad_image->mutable_data_ptr<scalar_t>(), batch, out_h, channels, height, width,
+                                   rows, bounds);
   } else {
     at::parallel_for(0, batch * out_h, warp::row_grain(out_w), [&](int64_t begin, int64_t end) {
-      for (int64_t row = begin; row < end; ++row) rows(row / out_h, row % out_h, row % out_h + 1, nullptr);
+      for (int64_t row = begin; row < end;) {  // contiguous runs of rows of one batch element
+        const int64_t v0 = row % out_h, n = std::min(end - row, out_h - v0);
+        rows(row / out_h, v0, v0 + n, nullptr);
+        row += n;
+      }
     });
   }
 }

@@ -8,13 +8,12 @@
 
 #include <optional>
 #include <tuple>
+#include <vector>
 
 #include "ops/cpu/warp_common.h"
 
 namespace raft_msf {
 namespace {
-
-using warp::Taps;
 
 void check_flow(const at::Tensor& flow) {
   RAFT_MSF_CHECK_DIM(flow, 4, "flow", "(B, 2, H, W)");
@@ -45,26 +44,48 @@ void splat_forward_impl(const at::Tensor& flow, const at::Tensor* values, at::Te
   const scalar_t* v_ptr = values ? values->const_data_ptr<scalar_t>() : nullptr;
   const scalar_t one = scalar_t(1);
   auto rows = [&](int64_t b, int64_t r0, int64_t r1, T* target) {
+    warp::RowTaps<T> taps(height, width, v_ptr ? width : 0);
     for (int64_t v = r0; v < r1; ++v) {
       const scalar_t* fx = f_ptr + b * 2 * hw + v * width;
       const scalar_t* fy = fx + hw;
       const scalar_t* val = v_ptr ? v_ptr + b * channels * hw + v * width : nullptr;
       const T vt = static_cast<T>(v);
+      if (!val) {  // ones (the occlusion masks): one plane, scattered point by point
+        for (int64_t u = 0; u < width; ++u) {
+          const T x = static_cast<T>(static_cast<scalar_t>(static_cast<T>(u) + static_cast<T>(fx[u])));
+          const T y = static_cast<T>(static_cast<scalar_t>(vt + static_cast<T>(fy[u])));
+          warp::Taps<T> t;
+          warp::compute_taps<T>(x, y, height, width, t);
+          if (t.n == 4) {  // all taps inside (unrolled)
+            target[t.off[0]] += one * t.w[0];
+            target[t.off[1]] += one * t.w[1];
+            target[t.off[2]] += one * t.w[2];
+            target[t.off[3]] += one * t.w[3];
+          } else {
+            for (int k = 0; k < t.n; ++k) target[t.off[k]] += one * t.w[k];
+          }
+        }
+        continue;
+      }
       for (int64_t u = 0; u < width; ++u) {
         // the target point, rounded to scalar_t as the reference's pixels + flow is
         const T x = static_cast<T>(static_cast<scalar_t>(static_cast<T>(u) + static_cast<T>(fx[u])));
         const T y = static_cast<T>(static_cast<scalar_t>(vt + static_cast<T>(fy[u])));
-        Taps<T> t;
-        warp::compute_taps<T>(x, y, height, width, t);
-        if (val) {
-          warp::scatter_channels<scalar_t, T>(target, val + u, hw, channels, hw, t);
-        } else {
-          warp::scatter_channels<scalar_t, T>(target, &one, 0, 1, hw, t);
-        }
+        taps.set(u, x, y);
       }
+      for (int64_t c = 0; c < channels; ++c) taps.scatter(target + c * hw, val + c * hw);
     }
   };
-  warp::deterministic_scatter<T>(out.mutable_data_ptr<scalar_t>(), batch, height, channels * hw, rows);
+  auto bounds = [&](int64_t b, int64_t r0, int64_t r1, int64_t& lo, int64_t& hi) {
+    for (int64_t v = r0; v < r1; ++v) {
+      const scalar_t* fy = f_ptr + b * 2 * hw + hw + v * width;
+      const T vt = static_cast<T>(v);
+      for (int64_t u = 0; u < width; ++u)
+        warp::tap_row_span<T>(static_cast<T>(static_cast<scalar_t>(vt + static_cast<T>(fy[u]))), height, lo, hi);
+    }
+  };
+  warp::deterministic_scatter<T>(out.mutable_data_ptr<scalar_t>(), batch, height, channels, height, width, rows,
+                                 bounds);
 }
 
 at::Tensor forward_splat_forward_kernel(const at::Tensor& flow_in, const std::optional<at::Tensor>& values_in) {
@@ -95,6 +116,10 @@ void splat_backward_impl(const at::Tensor& grad, const at::Tensor& flow, const a
   scalar_t* gv_ptr = grad_values ? grad_values->mutable_data_ptr<scalar_t>() : nullptr;
   const scalar_t one = scalar_t(1);
   at::parallel_for(0, batch * height, warp::row_grain(width), [&](int64_t begin, int64_t end) {
+    warp::RowTaps<T> taps(height, width, width);
+    std::vector<T> acc(static_cast<size_t>(gf_ptr ? 2 * width : 0));
+    T* ax = acc.data();
+    T* ay = ax + (gf_ptr ? width : 0);
     for (int64_t row = begin; row < end; ++row) {
       const int64_t b = row / height;
       const int64_t v = row % height;
@@ -105,21 +130,23 @@ void splat_backward_impl(const at::Tensor& grad, const at::Tensor& flow, const a
       for (int64_t u = 0; u < width; ++u) {
         const T x = static_cast<T>(static_cast<scalar_t>(static_cast<T>(u) + static_cast<T>(fx[u])));
         const T y = static_cast<T>(static_cast<scalar_t>(vt + static_cast<T>(fy[u])));
-        Taps<T> t;
-        warp::compute_taps<T>(x, y, height, width, t);
-        const int64_t p = v * width + u;
-        if (gv_ptr) {  // grad_values = bilinear sample of grad_out at the target point
-          warp::sample_channels<scalar_t, T>(g, channels, hw, t, gv_ptr + b * channels * hw + p, hw);
+        taps.set(u, x, y);
+      }
+      const int64_t p = v * width;
+      if (gv_ptr) {  // grad_values = bilinear sample of grad_out at the target point
+        for (int64_t c = 0; c < channels; ++c) taps.sample(g + c * hw, gv_ptr + b * channels * hw + c * hw + p);
+      }
+      if (gf_ptr) {  // d/d(target point) of sum_c values[c] * sample(grad_out[c])
+        std::fill(acc.begin(), acc.end(), T(0));
+        if (v_ptr) {
+          for (int64_t c = 0; c < channels; ++c)
+            taps.accumulate_coords_grad(g + c * hw, v_ptr + b * channels * hw + c * hw + p, ax, ay);
+        } else {
+          taps.accumulate_coords_grad(g, &one, ax, ay, 0);
         }
-        if (gf_ptr) {  // d/d(target point) of sum_c values[c] * sample(grad_out[c])
-          T gx, gy;
-          if (v_ptr) {
-            warp::sample_coords_grad<scalar_t, T>(g, v_ptr + b * channels * hw + p, hw, channels, hw, t, gx, gy);
-          } else {
-            warp::sample_coords_grad<scalar_t, T>(g, &one, 0, 1, hw, t, gx, gy);
-          }
-          gf_ptr[b * 2 * hw + p] = static_cast<scalar_t>(gx);
-          gf_ptr[b * 2 * hw + hw + p] = static_cast<scalar_t>(gy);
+        for (int64_t u = 0; u < width; ++u) {
+          gf_ptr[b * 2 * hw + p + u] = static_cast<scalar_t>(ax[u]);
+          gf_ptr[b * 2 * hw + hw + p + u] = static_cast<scalar_t>(ay[u]);
         }
       }
     }

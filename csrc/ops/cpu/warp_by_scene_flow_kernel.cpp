@@ -18,7 +18,6 @@ namespace {
 
 using warp::Camera;
 using warp::Projected;
-using warp::Taps;
 
 void check_image(const at::Tensor& image, const at::Tensor& disp, const char* name) {
   TORCH_CHECK(image.dim() == 4, name, " must be a 4-D (B, C, H, W) tensor, got ", image.dim(), "-D with shape ",
@@ -47,6 +46,7 @@ void warp_forward_impl(const at::Tensor& image, const at::Tensor& disp, const at
   const T min_depth = static_cast<T>(min_depth_d), max_depth = static_cast<T>(max_depth_d);
   const T w_t = static_cast<T>(width);
   at::parallel_for(0, batch * height, warp::row_grain(width), [&](int64_t begin, int64_t end) {
+    warp::RowTaps<T> taps(img_h, img_w, width);
     for (int64_t row = begin; row < end; ++row) {
       const int64_t b = row / height;
       const int64_t v = row % height;
@@ -57,17 +57,17 @@ void warp_forward_impl(const at::Tensor& image, const at::Tensor& disp, const at
       scalar_t* out = out_ptr + b * channels * hw + v * width;
       scalar_t* msk = mask_ptr + b * hw + v * width;
       const T vt = static_cast<T>(v);
+      // project the row and keep its taps, then sample channel plane by channel plane
       for (int64_t u = 0; u < width; ++u) {
         Projected<T> p;
         warp::project_pixel<T>(d_row[u], s_row[u], s_row[u + hw], s_row[u + 2 * hw], static_cast<T>(u), vt, w_t, cam,
                                min_depth, max_depth, p);
         // round to scalar_t as the unfused pair (project, then sample) would
         const T x = static_cast<T>(static_cast<scalar_t>(p.x)), y = static_cast<T>(static_cast<scalar_t>(p.y));
-        Taps<T> t;
-        warp::compute_taps<T>(x, y, img_h, img_w, t);
-        warp::sample_channels<scalar_t, T>(img, channels, img_plane, t, out + u, hw);
+        taps.set(u, x, y);
         msk[u] = warp::inside_map<T>(x, y, img_h, img_w) ? scalar_t(1) : scalar_t(0);
       }
+      for (int64_t c = 0; c < channels; ++c) taps.sample(img + c * img_plane, out + c * hw);
     }
   });
 }
@@ -111,15 +111,17 @@ void warp_backward_impl(const at::Tensor& grad, const at::Tensor* image, const a
   const T min_depth = static_cast<T>(min_depth_d), max_depth = static_cast<T>(max_depth_d);
   const T w_t = static_cast<T>(width);
 
-  // Rows [r0, r1) of batch b. Two passes per row, so that each touches few memory streams (the
-  // planes are often 4 KiB-aligned and would fight over the same L1 sets): 1. project, keep the
-  // points, and (geometry_grad) the owned disp / sf gradients; 2. (target) scatter into the image
-  // gradient.
+  // Rows [r0, r1) of batch b. Per row: 1. project every pixel, keep its projection and its taps;
+  // 2. (geometry_grad) the coords gradient channel plane by channel plane, then the chain rule
+  // into the owned disp / sf gradients; 3. (target) the image-gradient scatter, plane by plane.
   auto rows = [&](int64_t b, int64_t r0, int64_t r1, T* target) {
     const Camera<T>& cam = cams[static_cast<size_t>(b)];
-    std::vector<T> points(static_cast<size_t>(2 * width));
-    T* px = points.data();
-    T* py = px + width;
+    warp::RowTaps<T> taps(img_h, img_w, width);
+    std::vector<Projected<T>> proj(static_cast<size_t>(gd_ptr ? width : 0));
+    std::vector<T> acc(static_cast<size_t>(gd_ptr ? 2 * width : 0));
+    T* ax = acc.data();
+    T* ay = ax + (gd_ptr ? width : 0);
+    const scalar_t* img = img_ptr ? img_ptr + b * channels * img_plane : nullptr;
     for (int64_t v = r0; v < r1; ++v) {
       const int64_t o1 = b * hw + v * width;
       const int64_t o3 = b * 3 * hw + v * width;
@@ -127,20 +129,20 @@ void warp_backward_impl(const at::Tensor& grad, const at::Tensor* image, const a
       const T vt = static_cast<T>(v);
       for (int64_t u = 0; u < width; ++u) {
         Projected<T> p;
-        const T ut = static_cast<T>(u);
         const scalar_t* s = s_ptr + o3 + u;
-        warp::project_pixel<T>(d_ptr[o1 + u], s[0], s[hw], s[2 * hw], ut, vt, w_t, cam, min_depth, max_depth, p);
+        warp::project_pixel<T>(d_ptr[o1 + u], s[0], s[hw], s[2 * hw], static_cast<T>(u), vt, w_t, cam, min_depth,
+                               max_depth, p);
         // round to scalar_t as the unfused pair (project, then sample) would
-        const T x = static_cast<T>(static_cast<scalar_t>(p.x)), y = static_cast<T>(static_cast<scalar_t>(p.y));
-        px[u] = x;
-        py[u] = y;
-        if (gd_ptr) {
-          Taps<T> t;
-          warp::compute_taps<T>(x, y, img_h, img_w, t);
-          T gx, gy, gd, gs0, gs1, gs2;
-          warp::sample_coords_grad<scalar_t, T>(img_ptr + b * channels * img_plane, g + u, hw, channels, img_plane, t,
-                                                gx, gy);
-          warp::project_pixel_backward<T>(gx, gy, ut, vt, w_t, cam, p, gd, gs0, gs1, gs2);
+        taps.set(u, static_cast<T>(static_cast<scalar_t>(p.x)), static_cast<T>(static_cast<scalar_t>(p.y)));
+        if (gd_ptr) proj[static_cast<size_t>(u)] = p;
+      }
+      if (gd_ptr) {
+        std::fill(acc.begin(), acc.end(), T(0));
+        for (int64_t c = 0; c < channels; ++c) taps.accumulate_coords_grad(img + c * img_plane, g + c * hw, ax, ay);
+        for (int64_t u = 0; u < width; ++u) {
+          T gd, gs0, gs1, gs2;
+          warp::project_pixel_backward<T>(ax[u], ay[u], static_cast<T>(u), vt, w_t, cam, proj[static_cast<size_t>(u)],
+                                          gd, gs0, gs1, gs2);
           gd_ptr[o1 + u] = static_cast<scalar_t>(gd);
           gs_ptr[o3 + u] = static_cast<scalar_t>(gs0);
           gs_ptr[o3 + u + hw] = static_cast<scalar_t>(gs1);
@@ -148,20 +150,35 @@ void warp_backward_impl(const at::Tensor& grad, const at::Tensor* image, const a
         }
       }
       if (target) {
-        for (int64_t u = 0; u < width; ++u) {
-          Taps<T> t;
-          warp::compute_taps<T>(px[u], py[u], img_h, img_w, t);
-          warp::scatter_channels<scalar_t, T>(target, g + u, hw, channels, img_plane, t);
-        }
+        for (int64_t c = 0; c < channels; ++c) taps.scatter(target + c * img_plane, g + c * hw);
       }
     }
   };
   if (grad_image) {
-    warp::deterministic_scatter<T>(grad_image->mutable_data_ptr<scalar_t>(), batch, height, channels * img_plane,
-                                   rows);
+    auto bounds = [&](int64_t b, int64_t r0, int64_t r1, int64_t& lo, int64_t& hi) {
+      const Camera<T>& cam = cams[static_cast<size_t>(b)];
+      for (int64_t v = r0; v < r1; ++v) {
+        const int64_t o1 = b * hw + v * width;
+        const int64_t o3 = b * 3 * hw + v * width;
+        const T vt = static_cast<T>(v);
+        for (int64_t u = 0; u < width; ++u) {
+          Projected<T> p;
+          const scalar_t* s = s_ptr + o3 + u;
+          warp::project_pixel<T>(d_ptr[o1 + u], s[0], s[hw], s[2 * hw], static_cast<T>(u), vt, w_t, cam, min_depth,
+                                 max_depth, p);
+          warp::tap_row_span<T>(static_cast<T>(static_cast<scalar_t>(p.y)), img_h, lo, hi);
+        }
+      }
+    };
+    warp::deterministic_scatter<T>(grad_image->mutable_data_ptr<scalar_t>(), batch, height, channels, img_h, img_w,
+                                   rows, bounds);
   } else {
     at::parallel_for(0, batch * height, warp::row_grain(width), [&](int64_t begin, int64_t end) {
-      for (int64_t row = begin; row < end; ++row) rows(row / height, row % height, row % height + 1, nullptr);
+      for (int64_t row = begin; row < end;) {  // contiguous runs of rows of one batch element
+        const int64_t v0 = row % height, n = std::min(end - row, height - v0);
+        rows(row / height, v0, v0 + n, nullptr);
+        row += n;
+      }
     });
   }
 }

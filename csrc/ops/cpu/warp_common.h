@@ -1,6 +1,7 @@
 // Shared pieces of the warping kernels (project_scene_flow, bilinear_sample, warp_by_scene_flow,
-// forward_splat): argument checks, the bilinear tap computation, the scene-flow projection with its
-// chain rule, and a deterministic scatter scheduler. Everything here mirrors
+// forward_splat): argument checks, the bilinear tap computation (per point, and per row of points
+// applied channel plane by channel plane), the scene-flow projection with its chain rule, and a
+// deterministic scatter scheduler that zeroes and reduces only the rows a chunk can touch. Everything here mirrors
 // raft_msf/ops/reference.py, which is the written semantics; see the contracts below.
 #pragma once
 
@@ -161,93 +162,140 @@ inline bool inside_map(T x, T y, int64_t height, int64_t width) {
          y <= static_cast<T>(height - 1);
 }
 
-// samples[c * out_stride] = sum_k w_k image[c * plane + off_k] for c < channels.
-template <typename scalar_t, typename T>
-inline void sample_channels(const scalar_t* image, int64_t channels, int64_t plane, const Taps<T>& t,
-                            scalar_t* out, int64_t out_stride) {
-  if (t.n == 4) {  // all taps inside (unrolled; same order of additions)
-    for (int64_t c = 0; c < channels; ++c) {
-      const scalar_t* img = image + c * plane;
+// The taps of one row of points, computed once and then applied channel by channel (so each
+// pass over a channel plane touches only its two source rows and one output row, and the tap
+// arithmetic is not repeated per channel). Points whose four taps are all inside (the common
+// case) are kept as structure-of-arrays (flat offset of the top-left tap and the four weights);
+// the others keep their full Taps (only those taps inside the map: zero padding, so a NaN of a
+// border pixel cannot leak). Per output element the products and the order of the additions are
+// those of a per-pixel loop over the taps k = 0..n-1 (and over the channels, for the coords
+// gradient), so the results do not depend on this layout.
+template <typename T>
+class RowTaps {
+ public:
+  RowTaps(int64_t height, int64_t width, int64_t count) : height_(height), width_(width), count_(count) {
+    const size_t n = static_cast<size_t>(std::max<int64_t>(count, 0));
+    fast_.resize(n);
+    off_.resize(n);
+    wx1_.resize(n);
+    wy1_.resize(n);
+    for (auto& w : w_) w.resize(n);
+    slow_.reset(new Taps<T>[n]);  // default-initialised: only the slow points' entries are written and read
+  }
+
+  int64_t count() const { return count_; }
+
+  // Taps of point u of the row: the fast path of compute_taps, stored as arrays, else compute_taps.
+  inline void set(int64_t u, T x, T y) {
+    if (x >= T(0) && y >= T(0) && x < static_cast<T>(width_ - 1) && y < static_cast<T>(height_ - 1)) {
+      const int64_t ix0 = static_cast<int64_t>(x);
+      const int64_t iy0 = static_cast<int64_t>(y);
+      const T wx1 = x - static_cast<T>(ix0);
+      const T wy1 = y - static_cast<T>(iy0);
+      const T wx0 = T(1) - wx1;
+      const T wy0 = T(1) - wy1;
+      fast_[u] = 1;
+      off_[u] = iy0 * width_ + ix0;
+      wx1_[u] = wx1;
+      wy1_[u] = wy1;
+      w_[0][u] = wx0 * wy0;
+      w_[1][u] = wx0 * wy1;
+      w_[2][u] = wx1 * wy0;
+      w_[3][u] = wx1 * wy1;
+      return;
+    }
+    fast_[u] = 0;
+    compute_taps<T>(x, y, height_, width_, slow_[u]);
+  }
+
+  // out[u] = sum_k w_k plane[off_k] for the row's points (one channel plane of the sampled map).
+  template <typename scalar_t>
+  void sample(const scalar_t* plane, scalar_t* out) const {
+    const int64_t w = width_;
+    for (int64_t u = 0; u < count_; ++u) {
       T acc = T(0);
-      acc += static_cast<T>(img[t.off[0]]) * t.w[0];
-      acc += static_cast<T>(img[t.off[1]]) * t.w[1];
-      acc += static_cast<T>(img[t.off[2]]) * t.w[2];
-      acc += static_cast<T>(img[t.off[3]]) * t.w[3];
-      out[c * out_stride] = static_cast<scalar_t>(acc);
+      if (fast_[u]) {
+        const scalar_t* p = plane + off_[u];
+        acc += static_cast<T>(p[0]) * w_[0][u];
+        acc += static_cast<T>(p[w]) * w_[1][u];
+        acc += static_cast<T>(p[1]) * w_[2][u];
+        acc += static_cast<T>(p[w + 1]) * w_[3][u];
+      } else {
+        const Taps<T>& t = slow_[u];
+        for (int k = 0; k < t.n; ++k) acc += static_cast<T>(plane[t.off[k]]) * t.w[k];
+      }
+      out[u] = static_cast<scalar_t>(acc);
     }
-    return;
   }
-  for (int64_t c = 0; c < channels; ++c) {
-    const scalar_t* img = image + c * plane;
-    T acc = T(0);
-    for (int k = 0; k < t.n; ++k) acc += static_cast<T>(img[t.off[k]]) * t.w[k];
-    out[c * out_stride] = static_cast<scalar_t>(acc);
-  }
-}
 
-// dL/dx, dL/dy of the samples at one point: sum_c g[c * g_stride] sum_k (gx_k, gy_k) image[c, off_k].
-template <typename scalar_t, typename T>
-inline void sample_coords_grad(const scalar_t* image, const scalar_t* g, int64_t g_stride, int64_t channels,
-                               int64_t plane, const Taps<T>& t, T& gx, T& gy) {
-  gx = T(0);
-  gy = T(0);
-  if (t.n == 0) return;
-  if (t.n == 4) {  // all taps inside (unrolled; same order of additions)
-    for (int64_t c = 0; c < channels; ++c) {
-      const scalar_t* img = image + c * plane;
-      const T v0 = static_cast<T>(img[t.off[0]]), v1 = static_cast<T>(img[t.off[1]]);
-      const T v2 = static_cast<T>(img[t.off[2]]), v3 = static_cast<T>(img[t.off[3]]);
-      T dx = T(0), dy = T(0);
-      dx += t.gx[0] * v0;
-      dy += t.gy[0] * v0;
-      dx += t.gx[1] * v1;
-      dy += t.gy[1] * v1;
-      dx += t.gx[2] * v2;
-      dy += t.gy[2] * v2;
-      dx += t.gx[3] * v3;
-      dy += t.gy[3] * v3;
-      const T gc = static_cast<T>(g[c * g_stride]);
-      gx += gc * dx;
-      gy += gc * dy;
+  // gx[u] += g[u] * d sample / dx, gy[u] likewise, for one channel (plane of the sampled map, g
+  // the row of that channel's incoming gradient). Start from gx = gy = 0 and call it for the
+  // channels in order: the sums are sample_coords_grad's.
+  template <typename scalar_t>
+  void accumulate_coords_grad(const scalar_t* plane, const scalar_t* g, T* gx, T* gy, int64_t g_step = 1) const {
+    const int64_t w = width_;
+    for (int64_t u = 0; u < count_; ++u) {
+      if (fast_[u]) {
+        const scalar_t* p = plane + off_[u];
+        const T v0 = static_cast<T>(p[0]), v1 = static_cast<T>(p[w]);
+        const T v2 = static_cast<T>(p[1]), v3 = static_cast<T>(p[w + 1]);
+        const T wx1 = wx1_[u], wy1 = wy1_[u];
+        const T wx0 = T(1) - wx1, wy0 = T(1) - wy1;
+        T dx = T(0), dy = T(0);
+        dx += -wy0 * v0;
+        dy += -wx0 * v0;
+        dx += -wy1 * v1;
+        dy += wx0 * v1;
+        dx += wy0 * v2;
+        dy += -wx1 * v2;
+        dx += wy1 * v3;
+        dy += wx1 * v3;
+        const T gc = static_cast<T>(g[u * g_step]);
+        gx[u] += gc * dx;
+        gy[u] += gc * dy;
+      } else {
+        const Taps<T>& t = slow_[u];
+        if (t.n == 0) continue;
+        T dx = T(0), dy = T(0);
+        for (int k = 0; k < t.n; ++k) {
+          const T val = static_cast<T>(plane[t.off[k]]);
+          dx += t.gx[k] * val;
+          dy += t.gy[k] * val;
+        }
+        const T gc = static_cast<T>(g[u * g_step]);
+        gx[u] += gc * dx;
+        gy[u] += gc * dy;
+      }
     }
-    return;
   }
-  for (int64_t c = 0; c < channels; ++c) {
-    const scalar_t* img = image + c * plane;
-    T dx = T(0), dy = T(0);
-    for (int k = 0; k < t.n; ++k) {
-      const T val = static_cast<T>(img[t.off[k]]);
-      dx += t.gx[k] * val;
-      dy += t.gy[k] * val;
-    }
-    const T gc = static_cast<T>(g[c * g_stride]);
-    gx += gc * dx;
-    gy += gc * dy;
-  }
-}
 
-// target[c * plane + off_k] += w_k g[c * g_stride] for c < channels (the transposed sampling).
-template <typename scalar_t, typename T>
-inline void scatter_channels(T* target, const scalar_t* g, int64_t g_stride, int64_t channels, int64_t plane,
-                             const Taps<T>& t) {
-  if (t.n == 0) return;
-  if (t.n == 4) {  // all taps inside (unrolled)
-    for (int64_t c = 0; c < channels; ++c) {
-      const T gc = static_cast<T>(g[c * g_stride]);
-      T* tgt = target + c * plane;
-      tgt[t.off[0]] += gc * t.w[0];
-      tgt[t.off[1]] += gc * t.w[1];
-      tgt[t.off[2]] += gc * t.w[2];
-      tgt[t.off[3]] += gc * t.w[3];
+  // target[off_k] += w_k g[u * g_step] for the row's points (one channel plane of the gradient).
+  template <typename scalar_t>
+  void scatter(T* target, const scalar_t* g, int64_t g_step = 1) const {
+    const int64_t w = width_;
+    for (int64_t u = 0; u < count_; ++u) {
+      const T gc = static_cast<T>(g[u * g_step]);
+      if (fast_[u]) {
+        T* p = target + off_[u];
+        p[0] += gc * w_[0][u];
+        p[w] += gc * w_[1][u];
+        p[1] += gc * w_[2][u];
+        p[w + 1] += gc * w_[3][u];
+      } else {
+        const Taps<T>& t = slow_[u];
+        for (int k = 0; k < t.n; ++k) target[t.off[k]] += gc * t.w[k];
+      }
     }
-    return;
   }
-  for (int64_t c = 0; c < channels; ++c) {
-    const T gc = static_cast<T>(g[c * g_stride]);
-    T* tgt = target + c * plane;
-    for (int k = 0; k < t.n; ++k) tgt[t.off[k]] += gc * t.w[k];
-  }
-}
+
+ private:
+  int64_t height_, width_, count_;
+  std::vector<uint8_t> fast_;
+  std::vector<int64_t> off_;
+  std::vector<T> wx1_, wy1_;
+  std::vector<T> w_[4];
+  std::unique_ptr<Taps<T>[]> slow_;
+};
 
 // Per-batch camera constants of the projection: K (row-major 3x3) and f_x * baseline.
 template <typename T>
@@ -333,7 +381,21 @@ inline void project_pixel_backward(T gx, T gy, T u, T v, T width, const Camera<T
 // Row grain for parallel_for over rows of `width` pixels (~4k pixels per task).
 inline int64_t row_grain(int64_t width) { return std::max<int64_t>(1, 4096 / std::max<int64_t>(1, width)); }
 
-// Deterministic scatter into out (batch, plane) with plane = C*H*W target elements per batch.
+// Rows of a map of `height` rows that the taps of a point with row coordinate y can touch, widened
+// by one row on each side (so that a y rounded differently by the caller is still covered): lo and hi
+// are lowered / raised to include them; non-finite y touches nothing.
+template <typename T>
+inline void tap_row_span(T y, int64_t height, int64_t& lo, int64_t& hi) {
+  if (!std::isfinite(y)) return;
+  const T margin = static_cast<T>(kOutsideMargin);
+  y = std::min(std::max(y, -margin), static_cast<T>(height) + margin);
+  const int64_t y0 = static_cast<int64_t>(std::floor(y));
+  lo = std::min(lo, std::max<int64_t>(0, y0 - 1));
+  hi = std::max(hi, std::min<int64_t>(height - 1, y0 + 2));
+}
+
+// Deterministic scatter into out (batch, channels, map_rows, row_len), plane = channels * map_rows *
+// row_len target elements per batch element.
 //
 // The work is `batch` x `rows` source rows; body(b, row_begin, row_end, target) must add the
 // contributions of those rows of batch b into `target` (one batch plane, zeroed beforehand).
@@ -341,9 +403,14 @@ inline int64_t row_grain(int64_t width) { return std::max<int64_t>(1, 4096 / std
 // out itself for s = 0, a scratch plane otherwise; the scratch planes are then added to out in
 // the order s = 1, 2, ... So the result depends only on `splits`, which depends only on the
 // thread count (1 when batch >= threads): bit-for-bit repeatable for a given thread count, and
-// independent of scheduling. Scratch memory is (splits - 1) * batch * plane elements, capped.
-template <typename T, typename Body>
-void deterministic_scatter(T* out, int64_t batch, int64_t rows, int64_t plane, const Body& body) {
+// independent of scheduling. Scratch memory is (splits - 1) * batch * plane elements, capped;
+// bounds(b, row_begin, row_end, lo, hi) gives (conservatively) the map rows [lo, hi] that a chunk
+// can touch, and only those rows of its scratch plane are zeroed and added (the rest of the
+// scratch is never written, nor even paged in).
+template <typename T, typename Body, typename Bounds>
+void deterministic_scatter(T* out, int64_t batch, int64_t rows, int64_t channels, int64_t map_rows, int64_t row_len,
+                           const Body& body, const Bounds& bounds) {
+  const int64_t plane = channels * map_rows * row_len;
   if (batch == 0 || plane == 0) return;
   const int64_t threads = at::in_parallel_region() ? 1 : std::max<int64_t>(1, at::get_num_threads());
   int64_t splits = batch >= threads ? 1 : (threads + batch - 1) / batch;
@@ -353,23 +420,56 @@ void deterministic_scatter(T* out, int64_t batch, int64_t rows, int64_t plane, c
   std::unique_ptr<T[]> scratch;
   if (splits > 1) scratch.reset(new T[static_cast<size_t>((splits - 1) * batch * plane)]);
   T* scratch_ptr = scratch.get();
+  if (splits == 1) {  // one chunk per batch element, straight into out
+    at::parallel_for(0, batch, 1, [&](int64_t begin, int64_t end) {
+      for (int64_t b = begin; b < end; ++b) {
+        T* target = out + b * plane;
+        std::fill(target, target + plane, T(0));
+        if (rows > 0) body(b, 0, rows, target);
+      }
+    });
+    return;
+  }
+  std::vector<int64_t> span(static_cast<size_t>(2 * batch * splits), 0);  // [lo, hi] per chunk
   at::parallel_for(0, batch * splits, 1, [&](int64_t begin, int64_t end) {
     for (int64_t chunk = begin; chunk < end; ++chunk) {
       const int64_t b = chunk / splits;
       const int64_t s = chunk % splits;
-      T* target = s == 0 ? out + b * plane : scratch_ptr + ((s - 1) * batch + b) * plane;
-      std::fill(target, target + plane, T(0));
       const int64_t r0 = rows * s / splits;
       const int64_t r1 = rows * (s + 1) / splits;
+      if (s == 0) {
+        T* target = out + b * plane;
+        std::fill(target, target + plane, T(0));
+        if (r1 > r0) body(b, r0, r1, target);
+        continue;
+      }
+      int64_t lo = map_rows, hi = -1;
+      if (r1 > r0) bounds(b, r0, r1, lo, hi);
+      span[static_cast<size_t>(2 * chunk)] = lo;
+      span[static_cast<size_t>(2 * chunk + 1)] = hi;
+      T* target = scratch_ptr + ((s - 1) * batch + b) * plane;
+      for (int64_t c = 0; lo <= hi && c < channels; ++c) {
+        T* first = target + (c * map_rows + lo) * row_len;
+        std::fill(first, first + (hi - lo + 1) * row_len, T(0));
+      }
+      // always run: the body may also compute owned outputs (e.g. the coords gradient) of these rows
       if (r1 > r0) body(b, r0, r1, target);
     }
   });
   if (splits > 1) {
-    const int64_t total = batch * plane;
-    at::parallel_for(0, total, 16384, [&](int64_t begin, int64_t end) {
-      for (int64_t s = 1; s < splits; ++s) {
-        const T* src = scratch_ptr + (s - 1) * total;
-        for (int64_t i = begin; i < end; ++i) out[i] += src[i];
+    // map row by map row, the chunks s = 1, 2, ... in order: the same sums as adding whole planes
+    at::parallel_for(0, batch * channels * map_rows, std::max<int64_t>(1, 16384 / std::max<int64_t>(1, row_len)),
+                     [&](int64_t begin, int64_t end) {
+      for (int64_t r = begin; r < end; ++r) {
+        const int64_t b = r / (channels * map_rows);
+        const int64_t y = r % map_rows;
+        T* dst = out + r * row_len;
+        for (int64_t s = 1; s < splits; ++s) {
+          const int64_t chunk = b * splits + s;
+          if (y < span[static_cast<size_t>(2 * chunk)] || y > span[static_cast<size_t>(2 * chunk + 1)]) continue;
+          const T* src = scratch_ptr + (s - 1) * batch * plane + r * row_len;
+          for (int64_t i = 0; i < row_len; ++i) dst[i] += src[i];
+        }
       }
     });
   }
