@@ -1,0 +1,157 @@
+"""Time of one RAFT-MSF training step: C++ kernel path vs pure-torch reference path, side by side.
+
+Method:
+  * One step = what :class:`raft_msf.train.Trainer` does per micro-batch with grad_accum 1:
+    ``run_selfsup_passes`` (L1->L2 and L2->L1 with autograd via ``forward_bidirectional``, the
+    flipped right pair under no_grad: 4 passes), ``SelfSupSceneFlowLoss``, backward, gradient
+    clipping (1.0) and an Adam step. Batch ``--batch`` (default 1), random images in [0, 1]
+    with KITTI-like intrinsics scaled to the crop, model in train mode, seed 0, float32.
+  * Sizes: 256x832 (the paper's training crop) and 128x416 (a small crop); ``--quick``: 64x192
+    and 128x416 with the small model and 2 iterations.
+  * For each size the two paths alternate (kernel, reference, kernel, ...) after one warm-up
+    step each, so drift in machine load hits both; the median of ``--repeats`` timed steps
+    (time.perf_counter) is reported with min/max, and ratio = reference / kernel median.
+    The reference path is ``raft_msf.ops.reference_mode()``.
+  * The optimizer state is shared across the two paths (timing only; the values do not matter).
+  * Threads: 2 by default (the issue's target is stated at 2 threads); ``--threads 0`` keeps
+    torch's default. The JSON records torch.get_num_threads(), the load average before and after
+    and the wall time, so a run on a busy machine can be recognised.
+  * Default run time on 2 cores: 1 warm-up + 3 timed steps per path and size, i.e. 8 release-size
+    steps at 256x832 (several seconds each) and 8 at 128x416: about 2-4 minutes. ``--quick``:
+    seconds.
+
+Usage:
+  python benchmarks/train_step.py                 # release-size model, 10 iterations, 3 repeats
+  python benchmarks/train_step.py --quick         # small model, smoke sizes, 2 repeats
+  python benchmarks/train_step.py --threads 1     # any thread count (0: torch's default)
+Writes benchmarks/results/train_step.json (or --out) atomically.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _K(batch: int, h: int, w: int):
+    import torch
+
+    sx, sy = w / 1242.0, h / 375.0
+    K = torch.tensor([[721.5377 * sx, 0.0, 609.5593 * sx], [0.0, 721.5377 * sy, 172.854 * sy], [0.0, 0.0, 1.0]])
+    return K.expand(batch, 3, 3).contiguous()
+
+
+def _step(model, loss_fn, opt, images, K):
+    import torch
+
+    from raft_msf.losses import run_selfsup_passes
+
+    opt.zero_grad(set_to_none=True)
+    passes = run_selfsup_passes(model, images, K, K)
+    out = loss_fn(images, K, *passes)
+    out.total.backward()
+    torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+    opt.step()
+    return float(out.total.detach())
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--quick", action="store_true", help="small model, 2 iterations, 64x192 and 128x416")
+    parser.add_argument("--model", default=None, help="model YAML (default: model_raft_msf.yaml; --quick: model_small.yaml)")
+    parser.add_argument("--iters", type=int, default=None, help="GRU iterations (default 10; --quick 2)")
+    parser.add_argument("--batch", type=int, default=1)
+    parser.add_argument("--repeats", type=int, default=None, help="timed steps per path and size (default 3; --quick 2)")
+    parser.add_argument("--threads", type=int, default=2, help="torch.set_num_threads (default 2; 0: torch's default)")
+    parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "train_step.json")
+    args = parser.parse_args(argv)
+
+    import torch
+
+    import raft_msf
+    from raft_msf.losses import SelfSupSceneFlowLoss, StereoImages
+    from raft_msf.model import RAFTMSF, RAFTMSFConfig
+    from raft_msf.ops import reference_mode
+    from raft_msf.train.config import CONFIG_DIR
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    started = time.perf_counter()
+    load_before = os.getloadavg()
+    model_yaml = args.model or ("model_small.yaml" if args.quick else "model_raft_msf.yaml")
+    path = Path(model_yaml) if Path(model_yaml).is_file() else CONFIG_DIR / model_yaml
+    iters = args.iters or (2 if args.quick else 10)
+    repeats = args.repeats or (2 if args.quick else 3)
+    sizes = [(64, 192), (128, 416)] if args.quick else [(256, 832), (128, 416)]
+    cfg = RAFTMSFConfig.from_yaml(path)
+    cfg = RAFTMSFConfig.from_dict({**cfg.to_dict(), "iters": iters, "mixed_precision": False})
+
+    torch.manual_seed(0)
+    model = RAFTMSF.from_config(cfg).train()
+    loss_fn = SelfSupSceneFlowLoss()
+    opt = torch.optim.Adam(model.parameters(), lr=1e-4)
+    registered = sorted(n for n in dir(torch.ops.raft_msf) if not n.startswith("_"))
+    cases = []
+    for h, w in sizes:
+        g = torch.Generator().manual_seed(1)
+        imgs = [torch.rand(args.batch, 3, h, w, generator=g) for _ in range(4)]
+        images = StereoImages(*imgs)
+        K = _K(args.batch, h, w)
+        times = {"kernel": [], "reference": []}
+        for path_name in ("kernel", "reference"):  # warm-up
+            with reference_mode(path_name == "reference"):
+                _step(model, loss_fn, opt, images, K)
+        for _ in range(repeats):
+            for path_name in ("kernel", "reference"):
+                with reference_mode(path_name == "reference"):
+                    t0 = time.perf_counter()
+                    _step(model, loss_fn, opt, images, K)
+                    times[path_name].append(time.perf_counter() - t0)
+        summary = {
+            p: {"median_s": statistics.median(v), "min_s": min(v), "max_s": max(v), "runs": len(v)} for p, v in times.items()
+        }
+        ratio = summary["reference"]["median_s"] / summary["kernel"]["median_s"]
+        cases.append({"height": h, "width": w, **summary, "ratio_reference_over_kernel": ratio})
+        print(f"{h}x{w}: kernel {summary['kernel']['median_s']:.3f} s, reference {summary['reference']['median_s']:.3f} s, "
+              f"ratio {ratio:.2f}x  (threads {torch.get_num_threads()}, iters {iters}, batch {args.batch})", flush=True)
+
+    report = {
+        "benchmark": "train_step",
+        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "torch": torch.__version__,
+        "raft_msf": raft_msf.__version__,
+        "python": sys.version.split()[0],
+        "platform": platform.platform(),
+        "cpu_count": os.cpu_count(),
+        "num_threads": torch.get_num_threads(),
+        "load_average_before": load_before,
+        "load_average_after": os.getloadavg(),
+        "wall_s": time.perf_counter() - started,
+        "quick": bool(args.quick),
+        "model_config": str(path.name),
+        "parameters": sum(p.numel() for p in model.parameters()),
+        "iters": iters,
+        "batch": args.batch,
+        "repeats": repeats,
+        "registered_ops": registered,
+        "step": "run_selfsup_passes (4 passes) + SelfSupSceneFlowLoss + backward + clip 1.0 + Adam",
+        "cases": cases,
+    }
+    from raft_msf.io_utils import atomic_write_text
+
+    atomic_write_text(args.out, json.dumps(report, indent=2) + "\n")
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
