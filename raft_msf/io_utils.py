@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import contextlib
 import os
-import tempfile
+import secrets
 from pathlib import Path
 from typing import Iterator, Sequence, Union
 
@@ -37,13 +37,23 @@ __all__ = [
 PathLike = Union[str, "os.PathLike[str]"]
 
 
+#: Mode of new files before the umask, as open() uses (mkstemp would give 0600).
 _DEFAULT_FILE_MODE = 0o666
+#: Attempts at a fresh random temporary name before giving up.
+_TEMP_NAME_ATTEMPTS = 100
 
 
-def _current_umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
+def _create_temp_file(target: Path, suffix: str) -> Path:
+    """Create an empty, new temporary file next to ``target`` (mode 0666 minus the umask)."""
+    for _ in range(_TEMP_NAME_ATTEMPTS):
+        tmp = target.with_name(f".{target.name}.{secrets.token_hex(6)}{suffix}")
+        try:
+            fd = os.open(str(tmp), os.O_CREAT | os.O_EXCL | os.O_WRONLY, _DEFAULT_FILE_MODE)
+        except FileExistsError:
+            continue
+        os.close(fd)
+        return tmp
+    raise FileExistsError(f"could not create a temporary file next to {target}")
 
 
 def _fsync_dir(directory: Path) -> None:
@@ -70,11 +80,7 @@ def atomic_path(path: PathLike, suffix: str = ".tmp") -> Iterator[Path]:
     """
     target = Path(path)
     target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{target.name}.", suffix=suffix, dir=str(target.parent))
-    # mkstemp creates the file 0600; give it the mode a plain open() would (0666 minus the umask).
-    os.fchmod(fd, _DEFAULT_FILE_MODE & ~_current_umask())
-    os.close(fd)
-    tmp = Path(tmp_name)
+    tmp = _create_temp_file(target, suffix)
     try:
         yield tmp
         # Flush the writer's data to disk before the rename makes it visible.
