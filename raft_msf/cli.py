@@ -13,7 +13,7 @@ import sys
 import time
 import typing
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Sequence
+from typing import Any, List, Optional, Sequence
 
 __all__ = ["main", "build_parser"]
 

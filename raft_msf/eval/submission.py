@@ -15,8 +15,6 @@ a D2 <= 0 (a point moving behind the camera) is written as 1/256 px rather than 
 
 from __future__ import annotations
 
-import os
-import tempfile
 import zipfile
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence, Union
@@ -26,6 +24,7 @@ import torch
 from torch import nn
 
 from ..geometry import KITTI_BASELINE_M
+from ..io_utils import atomic_path
 from .evaluator import EVAL_SIZE, _progress, predict_kitti_outputs
 
 __all__ = ["SUBMISSION_FOLDERS", "expected_submission_files", "check_submission", "write_submission", "zip_submission"]
@@ -60,20 +59,11 @@ def zip_submission(out_dir: PathLike, zip_path: PathLike, names: Sequence[str]) 
     zip_path = Path(zip_path)
     files = check_submission(out_dir, names)
     zip_path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{zip_path.name}.", suffix=".tmp", dir=str(zip_path.parent))
-    os.close(fd)
-    tmp = Path(tmp_name)
-    try:
+    with atomic_path(zip_path) as tmp:
         # PNGs are already deflate-compressed: store them.
         with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_STORED) as zf:
             for rel in files:
                 zf.write(out_dir / rel, arcname=rel)
-        with open(tmp, "rb+") as handle:
-            os.fsync(handle.fileno())
-        os.replace(tmp, zip_path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
     return zip_path
 
 

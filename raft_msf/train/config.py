@@ -24,6 +24,7 @@ from typing import Any, Dict, List, Literal, Mapping, Optional, Sequence, Tuple,
 
 import yaml
 
+from ..io_utils import atomic_write_text
 from ..model.config import PRESETS as MODEL_PRESETS
 from ..model.config import load_config as load_model_preset
 
@@ -201,7 +202,7 @@ class TrainConfig:
         """YAML text of :meth:`to_dict`; also written (atomically) to ``path`` when given."""
         text = yaml.safe_dump(self.to_dict(), sort_keys=False)
         if path is not None:
-            _atomic_write_text(Path(path), text)
+            atomic_write_text(Path(path), text)
         return text
 
     # -- checks -----------------------------------------------------------------------------
@@ -543,17 +544,3 @@ def load_train_config(path: Optional[Union[str, Path]], overrides: Sequence[str]
     return TrainConfig.from_dict(data, base_dir=base_dir)
 
 
-def _atomic_write_text(path: Path, text: str) -> None:
-    try:
-        from raft_msf.io_utils import atomic_write_text
-    except ImportError:  # the shared helper not available: same recipe here
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.tmp.{os.getpid()}")
-        with open(tmp, "w") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-        return
-    path.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(path, text)

@@ -20,7 +20,6 @@ Everything else (optimizer, schedule, checkpoints, logging, DDP) is :class:`Trai
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from pathlib import Path
 from typing import Any, Dict, Iterator, List, Optional, Tuple

@@ -27,18 +27,17 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import json
-import math
 import os
 import time
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Dict, Iterator, List, Optional, Tuple
+from typing import Any, Dict, Iterator, List, Optional, Tuple
 
 import torch
 from torch import Tensor, nn
 
-from .checkpoint import CheckpointError, latest_checkpoint, load_checkpoint, restore_rng_state, save_checkpoint
+from .checkpoint import latest_checkpoint, load_checkpoint, restore_rng_state, save_checkpoint
 from .config import ConfigError, TrainConfig
 from .distributed import DistInfo, StepBatchSampler, all_reduce_mean, barrier, init_distributed
 

@@ -6,7 +6,7 @@ import torch.nn.functional as F
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from raft_msf.ops import CorrBlock, corr_lookup, corr_pyramid, reference, reference_mode
+from raft_msf.ops import CorrBlock, corr_lookup, reference, reference_mode
 from tests._testing import assert_close, gradcheck64, pixel_grid
 
 
