@@ -206,18 +206,7 @@ std::tuple<at::Tensor, at::Tensor> corr_block_backward_cpu(at::TensorList grads,
       }
     };
     if (need_fmap2) {
-      // One buffer per chunk; chunk boundaries depend only on N and the chunk count.
-      at::parallel_for(0, chunks, 1, [&](int64_t cb, int64_t ce) {
-        for (int64_t c = cb; c < ce; ++c) run_rows(N * c / chunks, N * (c + 1) / chunks, bufp + c * total);
-      });
-      if (chunks > 1) {
-        at::parallel_for(0, total, 16384, [&](int64_t eb, int64_t ee) {
-          for (int64_t c = 1; c < chunks; ++c) {
-            const scalar_t* src = bufp + c * total;
-            for (int64_t e = eb; e < ee; ++e) bufp[e] += src[e];
-          }
-        });
-      }
+      corr::chunked_scatter(N, chunks, total, bufp, run_rows);
     } else {
       at::parallel_for(0, N, 16, [&](int64_t nb, int64_t ne) { run_rows(nb, ne, nullptr); });
     }

@@ -213,6 +213,26 @@ inline at::Tensor scaled_channels_last(const at::Tensor& fmap1, double scale) {
 }
 
 
+// Deterministic scatter over N query rows: `run(begin, end, buffer)` accumulates into the
+// buffer of its chunk (`chunks` contiguous ranges of rows, each with its own `total`-element
+// slice of `buffers`, zero-initialised by the caller); the slices are then summed into the
+// first in chunk order. Chunk boundaries depend only on N and `chunks`, so the result is
+// bitwise repeatable for a given chunk count.
+template <typename scalar_t, typename Run>
+inline void chunked_scatter(int64_t N, int64_t chunks, int64_t total, scalar_t* buffers, const Run& run) {
+  at::parallel_for(0, chunks, 1, [&](int64_t cb, int64_t ce) {
+    for (int64_t c = cb; c < ce; ++c) run(N * c / chunks, N * (c + 1) / chunks, buffers + c * total);
+  });
+  if (chunks > 1) {
+    at::parallel_for(0, total, 16384, [&](int64_t eb, int64_t ee) {
+      for (int64_t c = 1; c < chunks; ++c) {
+        const scalar_t* src = buffers + c * total;
+        for (int64_t e = eb; e < ee; ++e) buffers[e] += src[e];
+      }
+    });
+  }
+}
+
 // at::empty for big outputs (the pyramid levels, dense level gradients): asks Linux for
 // transparent huge pages on the 2 MiB-aligned interior before the first touch, so a fresh
 // mapping costs one page fault per 2 MiB instead of per 4 KiB (THP in "madvise" mode, the

@@ -213,19 +213,7 @@ std::tuple<at::Tensor, std::vector<at::Tensor>, at::Tensor> window_backward_cl(
       }
     };
     if (need_pf2) {
-      // One buffer per chunk; chunk boundaries depend only on N and the chunk count.
-      at::parallel_for(0, chunks, 1, [&](int64_t cb, int64_t ce) {
-        for (int64_t c = cb; c < ce; ++c) run_queries(N * c / chunks, N * (c + 1) / chunks, bufp + c * total);
-      });
-      // Fixed-order reduction of the chunk buffers into chunk 0.
-      if (chunks > 1) {
-        at::parallel_for(0, total, 16384, [&](int64_t eb, int64_t ee) {
-          for (int64_t c = 1; c < chunks; ++c) {
-            const scalar_t* src = bufp + c * total;
-            for (int64_t e = eb; e < ee; ++e) bufp[e] += src[e];
-          }
-        });
-      }
+      corr::chunked_scatter(N, chunks, total, bufp, run_queries);
     } else {
       at::parallel_for(0, N, 1, [&](int64_t qb, int64_t qe) { run_queries(qb, qe, nullptr); });
     }
