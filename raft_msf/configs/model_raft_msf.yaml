@@ -16,6 +16,8 @@ disp_init: two_convs
 disp_init_dim: 128
 disp_init_grad: true
 mask_detach: true
+mask_init: bilinear            # release: default (PyTorch init)
+upsample_padding: replicate    # release: zeros
 first_lookup_raw_logit: false
 iters: 10
 mixed_precision: false

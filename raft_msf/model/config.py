@@ -17,11 +17,14 @@ import yaml
 
 from ..geometry import KITTI_BASELINE_M, MAX_DISP_FRACTION
 from ..io_utils import atomic_write_text
+from .upsample import UPSAMPLE_PADDINGS, UpsamplePadding
 
-__all__ = ["RAFTMSFConfig", "DispInit", "PRESETS", "load_config"]
+__all__ = ["RAFTMSFConfig", "DispInit", "MaskInit", "PRESETS", "load_config"]
 
 DispInit = Literal["zero", "one_conv", "two_convs"]
 _DISP_INITS = ("zero", "one_conv", "two_convs")
+MaskInit = Literal["bilinear", "default"]
+_MASK_INITS = ("bilinear", "default")
 _TUPLE_FIELDS = {"encoder_dims": 3, "motion_corr_dims": 2, "motion_state_dims": 2, "head_dims": 2}
 
 
@@ -47,6 +50,11 @@ class RAFTMSFConfig:
             False is the release, which detaches the initial logit before the first update, so its
             init head never receives a gradient.
         mask_detach: mask head on the detached hidden state (the release).
+        mask_init: initialisation of the mask head's last conv: 'bilinear' (zero weights, bias =
+            the logits for which convex upsampling is bilinear interpolation, so smooth fields
+            start smooth) or 'default' (PyTorch's init, the release).
+        upsample_padding: border neighbours of the convex upsampling: 'replicate' (a constant
+            field stays constant) or 'zeros' (RAFT and the release).
         first_lookup_raw_logit: first lookup projects with logit * max_disp without the sigmoid (the
             release); False uses sigmoid(logit) * max_disp for every lookup.
         iters: recurrent updates per forward pass.
@@ -73,6 +81,8 @@ class RAFTMSFConfig:
     disp_init_dim: int = 128
     disp_init_grad: bool = True
     mask_detach: bool = True
+    mask_init: MaskInit = "bilinear"
+    upsample_padding: UpsamplePadding = "replicate"
     first_lookup_raw_logit: bool = False
     iters: int = 10
     mixed_precision: bool = False
@@ -89,6 +99,10 @@ class RAFTMSFConfig:
             setattr(self, name, value)
         if self.disp_init not in _DISP_INITS:
             raise ValueError(f"disp_init must be one of {_DISP_INITS}, got {self.disp_init!r}")
+        if self.mask_init not in _MASK_INITS:
+            raise ValueError(f"mask_init must be one of {_MASK_INITS}, got {self.mask_init!r}")
+        if self.upsample_padding not in UPSAMPLE_PADDINGS:
+            raise ValueError(f"upsample_padding must be one of {UPSAMPLE_PADDINGS}, got {self.upsample_padding!r}")
         for name in ("feature_dim", "hidden_dim", "context_dim", "corr_levels", "iters", "mask_dim", "disp_init_dim"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)!r}")

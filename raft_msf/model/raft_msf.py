@@ -26,10 +26,10 @@ from torch.profiler import record_function
 
 from ..geometry import KITTI_BASELINE_M, MAX_DISP_FRACTION, check_intrinsics, scale_intrinsics
 from ..ops import AlternateCorrBlock, CorrBlock, project_scene_flow
-from .config import DispInit, RAFTMSFConfig
+from .config import DispInit, MaskInit, RAFTMSFConfig
 from .encoder import BasicEncoder
 from .update import UpdateBlock
-from .upsample import convex_upsample
+from .upsample import UpsamplePadding, convex_upsample
 
 __all__ = ["RAFTMSF", "SceneFlowOutput"]
 
@@ -109,6 +109,8 @@ class RAFTMSF(nn.Module):
         disp_init_dim: int = 128,
         disp_init_grad: bool = True,
         mask_detach: bool = True,
+        mask_init: MaskInit = "bilinear",
+        upsample_padding: UpsamplePadding = "replicate",
         first_lookup_raw_logit: bool = False,
         iters: int = 10,
         mixed_precision: bool = False,
@@ -133,6 +135,7 @@ class RAFTMSF(nn.Module):
             mask_dim=cfg.mask_dim,
             upsample_factor=DOWNSAMPLE,
             mask_detach=cfg.mask_detach,
+            mask_init=cfg.mask_init,
         )
 
     @classmethod
@@ -264,8 +267,9 @@ class RAFTMSF(nn.Module):
             sf = sf + delta_sf.float()
             with record_function("raft_msf.upsample"):
                 mask = mask.float()
-                disp_up = convex_upsample(self._disp_fraction(disp_logit), mask, DOWNSAMPLE)
-                sf_up = convex_upsample(sf, mask, DOWNSAMPLE)
+                pad = cfg.upsample_padding
+                disp_up = convex_upsample(self._disp_fraction(disp_logit), mask, DOWNSAMPLE, pad)
+                sf_up = convex_upsample(sf, mask, DOWNSAMPLE, pad)
                 flow_up = project_scene_flow(disp_up, sf_up, K, cfg.baseline)[1]
             disps.append(disp_up)
             sfs.append(sf_up)

@@ -11,6 +11,8 @@ from typing import Sequence, Tuple
 import torch
 from torch import Tensor, nn
 
+from .upsample import bilinear_mask_logits
+
 __all__ = ["MotionEncoder", "SepConvGRU", "UpdateHead", "UpdateBlock"]
 
 #: Raw state channels the motion encoder appends to its features: induced flow (2), disparity (1), scene flow (3).
@@ -107,12 +109,15 @@ class UpdateBlock(nn.Module):
         upsample_factor: convex upsampling factor (8 for features at 1/8).
         mask_detach: feed the mask head the detached hidden state (the release), so the
             upsampling loss does not reach the GRU through the mask branch.
+        mask_init: ``"bilinear"`` starts the mask head's last conv at zero weights and the bias of
+            :func:`~raft_msf.model.upsample.bilinear_mask_logits` (convex upsampling = bilinear
+            interpolation at first); ``"default"`` keeps PyTorch's init (the release).
     """
 
     def __init__(self, corr_channels: int, hidden_dim: int = 128, context_dim: int = 128,
                  motion_corr_dims: Sequence[int] = (256, 192), motion_state_dims: Sequence[int] = (128, 64),
                  motion_dim: int = 128, head_dims: Sequence[int] = (64, 32), mask_dim: int = 256,
-                 upsample_factor: int = 8, mask_detach: bool = True):
+                 upsample_factor: int = 8, mask_detach: bool = True, mask_init: str = "default"):
         super().__init__()
         self.mask_detach = mask_detach
         self.encoder = MotionEncoder(corr_channels, motion_corr_dims, motion_state_dims, motion_dim)
@@ -124,6 +129,13 @@ class UpdateBlock(nn.Module):
             nn.Conv2d(hidden_dim, mask_dim, 3, padding=1), nn.ReLU(inplace=True),
             nn.Conv2d(mask_dim, 9 * upsample_factor**2, 1),
         )
+        if mask_init == "bilinear":
+            last = self.mask[-1]
+            with torch.no_grad():
+                last.weight.zero_()
+                last.bias.copy_(bilinear_mask_logits(upsample_factor))
+        elif mask_init != "default":
+            raise ValueError(f"mask_init must be 'bilinear' or 'default', got {mask_init!r}")
 
     def forward(self, net: Tensor, inp: Tensor, corr: Tensor, flow: Tensor, disp_logit: Tensor,
                 sf: Tensor) -> Tuple[Tensor, Tensor, Tensor, Tensor]:

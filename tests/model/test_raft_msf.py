@@ -142,17 +142,21 @@ def _grad_names(model, loss):
     return {n for n, p in model.named_parameters() if p.grad is not None}
 
 
-def test_every_parameter_gets_a_gradient():
-    model = tiny_model().train()
+@pytest.mark.parametrize("mask_init", ["default", "bilinear"])
+def test_every_parameter_gets_a_gradient(mask_init):
+    model = tiny_model(mask_init=mask_init).train()
     img1, img2 = smooth_pair(2, H, W)
     fwd, bwd = model.forward_bidirectional(img1, img2, intrinsics(2, H, W))
     loss = sum(t.mean() for o in (fwd, bwd) for t in o.disp + o.sf + o.flow)
     model.zero_grad(set_to_none=True)
     loss.backward()
+    # The bilinear start zeroes the mask head's last weights, so its first conv learns from the
+    # second step on (like a zero-initialised residual branch).
+    silent = {"update_block.mask.0.weight", "update_block.mask.0.bias"} if mask_init == "bilinear" else set()
     for name, p in model.named_parameters():
         assert p.grad is not None, name
         assert torch.isfinite(p.grad).all(), name
-        assert p.grad.abs().sum() > 0, name
+        assert (p.grad.abs().sum() > 0) == (name not in silent), name
 
 
 def test_default_model_every_parameter_gets_a_gradient():
@@ -270,7 +274,8 @@ def test_mixed_precision_outputs_float32():
 def test_mask_detach_in_model(mask_detach):
     # Zero last layers of both update heads: the states never change, so the upsampled outputs
     # depend on the GRU only through the mask (the heads' backward passes zero through W = 0).
-    model = tiny_model(mask_detach=mask_detach)
+    # PyTorch's mask init: the bilinear one starts with zero last weights, which block that path too.
+    model = tiny_model(mask_detach=mask_detach, mask_init="default")
     for head in (model.update_block.disp_head, model.update_block.sf_head):
         torch.nn.init.zeros_(head[-1].weight)
         torch.nn.init.zeros_(head[-1].bias)
