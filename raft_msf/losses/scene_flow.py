@@ -35,7 +35,7 @@ from .. import ops
 from ..geometry import KITTI_BASELINE_M, backproject, check_intrinsics, disp_to_depth
 from ._utils import check_map, check_mask, check_same_shape, masked_mean
 from .occlusion import disocclusion_mask
-from .photometric import DEFAULT_SSIM_WEIGHT, photometric_distance
+from .photometric import DEFAULT_SSIM_WEIGHT, Photometric, photometric_distance
 from .smoothness import DEFAULT_SMOOTH_BETA, edge_aware_smoothness_map
 
 __all__ = ["POINT_NORM_EPS", "SceneFlowLossTerms", "scene_flow_loss"]
@@ -62,13 +62,14 @@ def _one_direction(
     mask_src: Tensor,
     ssim_weight: float,
     smooth_beta: float,
+    photometric: Photometric,
 ) -> Tuple[Tensor, Tensor, Tensor]:
     """(image, points, smoothness) of one direction src -> tgt; coords_src = p' (B, 2, H, W)."""
     # One sampling call for the target image and the target points: same coordinates.
     samples, inside = ops.bilinear_sample(torch.cat([img_tgt, points_tgt], dim=1), coords_src)
     img_warp, points_warp = samples[:, : img_tgt.shape[1]], samples[:, img_tgt.shape[1] :]
     mask_src = mask_src & inside.bool()
-    image = masked_mean(photometric_distance(img_src, img_warp, ssim_weight), mask_src)
+    image = masked_mean(photometric_distance(img_src, img_warp, ssim_weight, photometric), mask_src)
     norm_src = points_src.norm(p=2, dim=1, keepdim=True) + POINT_NORM_EPS
     point_error = (points_src + sf_src - points_warp).norm(p=2, dim=1, keepdim=True) / norm_src
     points = masked_mean(point_error, mask_src)
@@ -90,6 +91,7 @@ def scene_flow_loss(
     ssim_weight: float = DEFAULT_SSIM_WEIGHT,
     smooth_beta: float = DEFAULT_SMOOTH_BETA,
     baseline: float = KITTI_BASELINE_M,
+    photometric: Photometric = "ssim_l1",
 ) -> SceneFlowLossTerms:
     """Image, 3-D point and 3-D smoothness terms of the forward and backward scene flow.
 
@@ -107,6 +109,8 @@ def scene_flow_loss(
         ssim_weight: alpha of rho.
         smooth_beta: edge sensitivity of the smoothness weights.
         baseline: stereo baseline in metres of the disparity -> depth conversion.
+        photometric: distance of the image term, ``"ssim_l1"`` (Self-Mono-SF) or ``"census"``
+            (:func:`raft_msf.losses.photometric.census_distance`).
 
     Returns:
         SceneFlowLossTerms(image, points, smoothness), 0-dim tensors (sums of both directions).
@@ -141,6 +145,6 @@ def scene_flow_loss(
             check_mask(occ_disp2, img2, "occ_disp2")
             mask2 = mask2 & occ_disp2
 
-    fwd = _one_direction(img1, img2, points1, points2, sf_fwd, coords_fwd, mask1, ssim_weight, smooth_beta)
-    bwd = _one_direction(img2, img1, points2, points1, sf_bwd, coords_bwd, mask2, ssim_weight, smooth_beta)
+    fwd = _one_direction(img1, img2, points1, points2, sf_fwd, coords_fwd, mask1, ssim_weight, smooth_beta, photometric)
+    bwd = _one_direction(img2, img1, points2, points1, sf_bwd, coords_bwd, mask2, ssim_weight, smooth_beta, photometric)
     return SceneFlowLossTerms(*(f + b for f, b in zip(fwd, bwd)))

@@ -11,7 +11,8 @@ REFERENCE.md sections 4 and 4.6. For iteration i (0-based) of N, with the full-r
 so ``total`` equals 2m in value while each part's gradient is rescaled to the larger one.
 div_i = 2^i with ``per_iteration_smooth_divisor=True`` (the release, REFERENCE.md 3.6 item 2:
 the per-pyramid-level divisor carried over to iterations, so iteration 10 gets 1/512 of the
-smoothness), 1 by default (the paper's equation). Constants: lambda_d_sm = 0.1,
+smoothness), 1 by default (the paper's equation); with ``smooth_reference_width`` = W_ref the
+smoothness terms are also multiplied by (W / W_ref)^2 (see the class). Constants: lambda_d_sm = 0.1,
 lambda_sf_pnt = 0.2, lambda_sf_sm = 200, gamma = 0.8, beta = 10, alpha = 0.85 (Self-Mono-SF
 losses.py, Bayrambai/raft-msf losses.py), all constructor arguments.
 
@@ -31,7 +32,7 @@ right-view scene flow is not needed and is dropped). The model's forward outputs
 entry per iteration, at the image resolution.
 
 ``LossOutput.terms`` (all detached 0-dim tensors, gamma-weighted sums over the iterations, before
-the lambda weights and the balancing, after the divisor): ``total``, ``disp`` (L_D), ``sf`` (L_S),
+the lambda weights and the balancing, after the divisor and the resolution factor): ``total``, ``disp`` (L_D), ``sf`` (L_S),
 ``disp_photo``, ``disp_smooth``, ``sf_image``, ``sf_points``, ``sf_smooth``.
 
 Ablations are switches of this one class (REFERENCE.md 11.4 anti-pattern 2): no points term
@@ -51,7 +52,7 @@ from ..geometry import KITTI_BASELINE_M, check_intrinsics, flip_intrinsics
 from ._utils import check_map, check_same_shape
 from .disparity import disparity_loss
 from .occlusion import stereo_occlusion_mask
-from .photometric import DEFAULT_SSIM_WEIGHT
+from .photometric import DEFAULT_SSIM_WEIGHT, PHOTOMETRIC_KINDS, Photometric
 from .scene_flow import scene_flow_loss
 from .smoothness import DEFAULT_SMOOTH_BETA
 
@@ -61,6 +62,7 @@ __all__ = [
     "DEFAULT_SF_POINTS_WEIGHT",
     "DEFAULT_SF_SMOOTH_WEIGHT",
     "SMOOTH_DIVISOR_BASE",
+    "PAPER_TRAIN_WIDTH",
     "StereoImages",
     "SceneFlowPrediction",
     "SelfSupPasses",
@@ -81,6 +83,8 @@ DEFAULT_SF_POINTS_WEIGHT = 0.2
 DEFAULT_SF_SMOOTH_WEIGHT = 200.0
 #: The release divides the smoothness terms of iteration i by SMOOTH_DIVISOR_BASE ** i.
 SMOOTH_DIVISOR_BASE = 2.0
+#: Image width of the paper's training crops (256 x 832), the reference of ``smooth_reference_width``.
+PAPER_TRAIN_WIDTH = 832
 
 
 @dataclass(frozen=True)
@@ -204,6 +208,16 @@ class SelfSupSceneFlowLoss(nn.Module):
         baseline: stereo baseline in metres (disparity -> depth).
         use_occlusion: use the stereo occlusion and temporal disocclusion masks (the
             Self-Mono-SF "NoOcc" ablation is False).
+        smooth_reference_width: when set, both smoothness terms are multiplied by
+            (W / smooth_reference_width)^2 for images of width W. Second differences of a field
+            that is smooth in the image grow as 1 / W^2 when the same scene is sampled more
+            coarsely, while the photometric terms do not, so fixed weights regularise a
+            low-resolution run much harder than the paper's 832-pixel-wide training
+            (6.8x at W = 320). ``PAPER_TRAIN_WIDTH`` (832) keeps the paper's balance at any
+            width; ``None`` (default) applies the weights as given, per pixel.
+        sf_photometric: distance of the scene-flow image term: ``"ssim_l1"`` (Self-Mono-SF,
+            RAFT-MSF) or ``"census"`` (soft ternary census, UnFlow / Multi-Mono-SF). The stereo
+            (disparity) term always uses SSIM + L1.
     """
 
     def __init__(
@@ -217,6 +231,8 @@ class SelfSupSceneFlowLoss(nn.Module):
         per_iteration_smooth_divisor: bool = False,
         baseline: float = KITTI_BASELINE_M,
         use_occlusion: bool = True,
+        smooth_reference_width: Optional[float] = None,
+        sf_photometric: Photometric = "ssim_l1",
     ) -> None:
         super().__init__()
         for name, value in (
@@ -232,6 +248,10 @@ class SelfSupSceneFlowLoss(nn.Module):
             raise ValueError(f"gamma must be > 0, got {gamma}")
         if not baseline > 0:
             raise ValueError(f"baseline must be > 0, got {baseline}")
+        if smooth_reference_width is not None and not smooth_reference_width > 0:
+            raise ValueError(f"smooth_reference_width must be > 0 or None, got {smooth_reference_width}")
+        if sf_photometric not in PHOTOMETRIC_KINDS:
+            raise ValueError(f"sf_photometric must be one of {PHOTOMETRIC_KINDS}, got {sf_photometric!r}")
         self.ssim_weight = ssim_weight
         self.disp_smooth_weight = disp_smooth_weight
         self.sf_points_weight = sf_points_weight
@@ -241,6 +261,8 @@ class SelfSupSceneFlowLoss(nn.Module):
         self.per_iteration_smooth_divisor = per_iteration_smooth_divisor
         self.baseline = baseline
         self.use_occlusion = use_occlusion
+        self.smooth_reference_width = smooth_reference_width
+        self.sf_photometric = sf_photometric
 
     def extra_repr(self) -> str:
         return (
@@ -248,7 +270,8 @@ class SelfSupSceneFlowLoss(nn.Module):
             f"sf_points_weight={self.sf_points_weight}, sf_smooth_weight={self.sf_smooth_weight}, "
             f"smooth_beta={self.smooth_beta}, gamma={self.gamma}, "
             f"per_iteration_smooth_divisor={self.per_iteration_smooth_divisor}, baseline={self.baseline}, "
-            f"use_occlusion={self.use_occlusion}"
+            f"use_occlusion={self.use_occlusion}, smooth_reference_width={self.smooth_reference_width}, "
+            f"sf_photometric={self.sf_photometric!r}"
         )
 
     def _check_predictions(
@@ -304,8 +327,11 @@ class SelfSupSceneFlowLoss(nn.Module):
         check_intrinsics(K)
         names = ("disp", "sf", "disp_photo", "disp_smooth", "sf_image", "sf_points", "sf_smooth")
         sums = {name: images.left1.new_zeros(()) for name in names}
+        resolution = 1.0
+        if self.smooth_reference_width is not None:
+            resolution = (images.width / self.smooth_reference_width) ** 2
         for i, weight in enumerate(sequence_weights(n, self.gamma)):
-            divisor = SMOOTH_DIVISOR_BASE**i if self.per_iteration_smooth_divisor else 1.0
+            divisor = (SMOOTH_DIVISOR_BASE**i if self.per_iteration_smooth_divisor else 1.0) / resolution
             if self.use_occlusion:
                 occ1 = stereo_occlusion_mask(disp_r1[i])
                 occ2 = stereo_occlusion_mask(disp_r2[i])
@@ -329,6 +355,7 @@ class SelfSupSceneFlowLoss(nn.Module):
                 ssim_weight=self.ssim_weight,
                 smooth_beta=self.smooth_beta,
                 baseline=self.baseline,
+                photometric=self.sf_photometric,
             )
             sf_smooth = sf.smoothness / divisor
             parts = {

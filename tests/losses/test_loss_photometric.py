@@ -103,3 +103,46 @@ def test_ssim_term_matches_avg_pool_formulation_values_and_gradients(dtype, tol,
     expected_grads = torch.autograd.grad((expected * weights).sum(), (x, y))
     for g, e in zip(grads, expected_grads):
         assert torch.allclose(g, e, rtol=1e-4 if dtype == torch.float32 else 1e-9, atol=tol * 10)
+
+
+# ---- soft census (sf_photometric="census") --------------------------------------------------
+
+
+def _textured(seed=0, h=16, w=20):
+    g = torch.Generator().manual_seed(seed)
+    return torch.rand(1, 3, h, w, generator=g, dtype=torch.float64) * 0.8 + 0.1
+
+
+def test_census_zero_for_identical_and_offset_images():
+    from raft_msf.losses.photometric import census_distance
+
+    x = _textured()
+    assert census_distance(x, x).abs().max() == 0
+    # The descriptor compares each pixel with its neighbours: an additive brightness offset cancels.
+    torch.testing.assert_close(census_distance(x, x + 0.05), torch.zeros(1, 1, 16, 20, dtype=torch.float64))
+
+
+def test_census_range_border_and_shift_sensitivity():
+    from raft_msf.losses.photometric import CENSUS_WINDOW, census_distance
+
+    x = _textured()
+    shifted = torch.roll(x, 1, dims=-1)
+    d = census_distance(x, shifted)
+    r = CENSUS_WINDOW // 2
+    assert d.shape == (1, 1, 16, 20)
+    assert d[..., :r, :].abs().max() == 0 and d[..., :, -r:].abs().max() == 0
+    assert ((d >= 0) & (d < 1)).all()
+    assert d[..., r:-r, r:-r].mean() > 0.3  # random texture shifted by a pixel: orderings disagree
+
+
+def test_census_selected_by_photometric_distance_and_differentiable():
+    from raft_msf.losses.photometric import census_distance
+
+    x = _textured(1, 9, 9)
+    y = _textured(2, 9, 9).requires_grad_(True)
+    torch.testing.assert_close(photometric_distance(x, y, kind="census"), census_distance(x, y))
+    assert torch.autograd.gradcheck(lambda t: census_distance(x, t).sum(), (y,))
+    with pytest.raises(ValueError, match="photometric kind"):
+        photometric_distance(x, y, kind="ncc")
+    with pytest.raises(ValueError, match="H, W >= 7"):
+        census_distance(x[..., :6, :], y[..., :6, :])

@@ -95,6 +95,36 @@ def test_per_iteration_divisor_changes_only_the_smoothness_terms(plane_scene):
     assert not torch.isclose(on["sf"], off["sf"])
 
 
+def test_smooth_reference_width_scales_only_the_smoothness_terms(plane_scene):
+    inputs = _scene_inputs(plane_scene, iters=2, perturb=0.05)
+    width = inputs[0].width
+    plain = SelfSupSceneFlowLoss()(*inputs).terms
+    same = SelfSupSceneFlowLoss(smooth_reference_width=width)(*inputs).terms
+    double = SelfSupSceneFlowLoss(smooth_reference_width=2 * width)(*inputs).terms
+    for name in plain:
+        torch.testing.assert_close(same[name], plain[name])  # at the reference width: the plain weights
+    for name in ("disp_photo", "sf_image", "sf_points"):
+        assert torch.equal(double[name], plain[name])
+    for name in ("disp_smooth", "sf_smooth"):
+        assert plain[name] > 0
+        torch.testing.assert_close(double[name], plain[name] / 4)  # (W / 2W)^2
+    with pytest.raises(ValueError, match="smooth_reference_width"):
+        SelfSupSceneFlowLoss(smooth_reference_width=0)
+
+
+def test_census_switch_changes_only_the_scene_flow_image_term(plane_scene):
+    inputs = _scene_inputs(plane_scene, iters=2, perturb=0.05)
+    ssim = SelfSupSceneFlowLoss()(*inputs).terms
+    census = SelfSupSceneFlowLoss(sf_photometric="census")(*inputs).terms
+    for name in ("disp", "disp_photo", "disp_smooth", "sf_points", "sf_smooth"):
+        assert torch.equal(census[name], ssim[name])
+    assert census["sf_image"] > 0 and not torch.isclose(census["sf_image"], ssim["sf_image"])
+    exact = SelfSupSceneFlowLoss(sf_photometric="census")(*_scene_inputs(plane_scene, iters=2)).terms
+    assert exact["sf_image"] < census["sf_image"]  # the exact scene flow matches better than a perturbed one
+    with pytest.raises(ValueError, match="sf_photometric"):
+        SelfSupSceneFlowLoss(sf_photometric="ncc")
+
+
 def test_no_occlusion_ablation_runs_without_right_disparities(plane_scene):
     images, K, fwd, bwd, _, _ = _scene_inputs(plane_scene, perturb=0.05)
     out = SelfSupSceneFlowLoss(use_occlusion=False)(images, K, fwd, bwd)
