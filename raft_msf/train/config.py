@@ -27,6 +27,8 @@ import yaml
 from ..io_utils import atomic_write_text
 from ..model.config import PRESETS as MODEL_PRESETS
 from ..model.config import load_config as load_model_preset
+from .grad_stats import DEFAULT_GRAD_NORM_GROUPS
+from .schedule import SCHEDULES, Schedule
 
 __all__ = [
     "ConfigError",
@@ -105,11 +107,13 @@ class LossConfig:
     per_iteration_smooth_divisor: bool = False  # True: the release's 2^ii smoothness divisor (REFERENCE §3.6 item 2)
     baseline: float = 0.54
     use_occlusion: bool = True
+    smooth_reference_width: Optional[float] = None  # 832: smoothness scaled by (W/832)^2, the paper's balance at any width
+    sf_photometric: Literal["ssim_l1", "census"] = "ssim_l1"  # scene-flow image term: Self-Mono-SF's or a soft census
 
 
 @dataclass
 class OptimConfig:
-    """Adam + MultiStepLR (stepped once per optimizer step; milestones in steps) + gradient clipping."""
+    """Adam + a learning-rate schedule (stepped once per optimizer step; see raft_msf.train.schedule) + clipping."""
 
     lr: float = 1e-4
     betas: Tuple[float, float] = (0.9, 0.999)
@@ -118,6 +122,9 @@ class OptimConfig:
     milestones: List[int] = field(default_factory=list)
     lr_gamma: float = 0.5
     grad_clip: Optional[float] = 1.0  # max global L2 norm after AMP unscale; None or 0: no clipping
+    schedule: Schedule = "multistep"  # multistep (milestones, lr_gamma, warmup_steps) | onecycle (RAFT's)
+    warmup_steps: int = 0  # multistep only: linear warm-up over this many steps
+    onecycle_pct_start: float = 0.05  # onecycle only: share of the run spent warming up (RAFT: 0.05)
 
 
 @dataclass
@@ -160,6 +167,8 @@ class TrainConfig:
     tensorboard: bool = True  # scalars + images when the tensorboard package is installed
     image_every: int = 0  # TensorBoard images every N steps; 0: never
     ddp_find_unused_parameters: bool = False
+    # parameter-name prefixes whose gradient norms are logged each step as grad_norm.<prefix>
+    grad_norm_groups: List[str] = field(default_factory=lambda: list(DEFAULT_GRAD_NORM_GROUPS))
 
     def __post_init__(self) -> None:
         if self.model is None:
@@ -238,6 +247,12 @@ class TrainConfig:
             raise ConfigError(f"data.flip_prob must be in [0, 1], got {self.data.flip_prob}")
         if self.optim.lr <= 0:
             raise ConfigError(f"optim.lr must be > 0, got {self.optim.lr}")
+        if self.optim.schedule not in SCHEDULES:
+            raise ConfigError(f"optim.schedule must be one of {', '.join(SCHEDULES)}, got {self.optim.schedule!r}")
+        if self.optim.warmup_steps < 0:
+            raise ConfigError(f"optim.warmup_steps must be >= 0, got {self.optim.warmup_steps}")
+        if not 0.0 < self.optim.onecycle_pct_start < 1.0:
+            raise ConfigError(f"optim.onecycle_pct_start must be in (0, 1), got {self.optim.onecycle_pct_start}")
         if list(self.optim.milestones) != sorted(self.optim.milestones):
             raise ConfigError(f"optim.milestones must be increasing, got {self.optim.milestones}")
         if self.device != "auto" and not (self.device == "cpu" or self.device.startswith("cuda")):

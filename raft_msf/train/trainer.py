@@ -39,6 +39,8 @@ from torch import Tensor, nn
 
 from .checkpoint import latest_checkpoint, load_checkpoint, restore_rng_state, save_checkpoint
 from .config import ConfigError, TrainConfig
+from .grad_stats import grouped_grad_norms
+from .schedule import build_scheduler
 from .distributed import DistInfo, StepBatchSampler, all_reduce_mean, barrier, init_distributed
 
 __all__ = ["TrainResult", "Trainer", "train", "JsonlLogger", "mix_seed"]
@@ -348,7 +350,7 @@ class Trainer:
             model.parameters(), lr=cfg.optim.lr, betas=tuple(cfg.optim.betas), eps=cfg.optim.eps,
             weight_decay=cfg.optim.weight_decay,
         )
-        scheduler = torch.optim.lr_scheduler.MultiStepLR(optimizer, milestones=list(cfg.optim.milestones), gamma=cfg.optim.lr_gamma)
+        scheduler = build_scheduler(optimizer, cfg.optim, cfg.total_steps)
         use_scaler = cfg.mixed_precision == "fp16"
         scaler = torch.amp.GradScaler(self.device.type, enabled=use_scaler)
         aug_gen = torch.Generator()  # CPU generator (the augmentation draws on the CPU)
@@ -431,6 +433,7 @@ class Trainer:
                     last_batch, last_fwd = batch, fwd
                 scaler.unscale_(optimizer)
                 self.on_gradients(step, model)
+                group_norms = grouped_grad_norms(model, cfg.grad_norm_groups)
                 if cfg.optim.grad_clip:
                     grad_norm = torch.nn.utils.clip_grad_norm_(params, cfg.optim.grad_clip)
                 else:
@@ -446,6 +449,7 @@ class Trainer:
                 vec = all_reduce_mean(torch.stack([step_terms[k] for k in names]).detach())
                 values = {k: float(v) for k, v in zip(names, vec.tolist())}
                 values["grad_norm"] = float(grad_norm)
+                values.update({f"grad_norm.{k}": v for k, v in group_norms.items()})
                 loss_value = values.get("total", float("nan"))
                 loss_history.append((step, loss_value))
                 for k, v in values.items():
