@@ -13,7 +13,7 @@ import sys
 import time
 import typing
 from pathlib import Path
-from typing import Any, List, Optional, Sequence
+from typing import Any, Dict, List, Optional, Sequence
 
 __all__ = ["main", "build_parser"]
 
@@ -34,8 +34,13 @@ def _parse_bool(text: str) -> bool:
     raise argparse.ArgumentTypeError(f"expected a boolean (true/false), got {text!r}")
 
 
-def add_dataclass_arguments(parser: argparse.ArgumentParser, cls: type, skip: Sequence[str] = ()) -> None:
-    """Add one ``--field-name`` option per field of dataclass ``cls`` (default: the field's default)."""
+def add_dataclass_arguments(parser: argparse.ArgumentParser, cls: type, skip: Sequence[str] = (),
+                            omit_unset: bool = False) -> None:
+    """Add one ``--field-name`` option per field of dataclass ``cls`` (default: the field's default).
+
+    With ``omit_unset`` an option the user does not give is left out of the namespace (so that a
+    preset can supply it); the help still shows the field's default.
+    """
     hints = typing.get_type_hints(cls)
     for field in dataclasses.fields(cls):
         if field.name in skip:
@@ -43,10 +48,11 @@ def add_dataclass_arguments(parser: argparse.ArgumentParser, cls: type, skip: Se
         kind = hints[field.name]
         option = "--" + field.name.replace("_", "-")
         default = field.default if field.default is not dataclasses.MISSING else None
+        value = argparse.SUPPRESS if omit_unset else default
         if kind is bool:
-            parser.add_argument(option, type=_parse_bool, default=default, metavar="BOOL", help=f"(default: {default})")
+            parser.add_argument(option, type=_parse_bool, default=value, metavar="BOOL", help=f"(default: {default})")
         elif kind in (int, float, str):
-            parser.add_argument(option, type=kind, default=default, help=f"(default: {default})")
+            parser.add_argument(option, type=kind, default=value, help=f"(default: {default})")
         else:
             raise TypeError(f"{cls.__name__}.{field.name}: unsupported option type {kind}")
 
@@ -256,9 +262,62 @@ def cmd_submit(args: argparse.Namespace) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    from .demo import DemoConfig, run_demo
+    from .demo import DemoConfig, demo_config, run_demo
 
-    run_demo(dataclass_from_args(DemoConfig, args))
+    fields = {f.name: getattr(args, f.name) for f in dataclasses.fields(DemoConfig)
+              if hasattr(args, f.name) and f.name not in ("preset", "train_overrides")}
+    try:
+        config = demo_config(args.preset, train_overrides=tuple(args.set or ()), **fields)
+    except ValueError as exc:
+        raise CLIError(str(exc)) from exc
+    run_demo(config)
+    return 0
+
+
+def _key_values(items: Optional[Sequence[str]], option: str) -> Dict[str, Any]:
+    """``["a=1", "b=x"]`` -> {"a": 1, "b": "x"} (values parsed as YAML scalars)."""
+    import yaml
+
+    out: Dict[str, Any] = {}
+    for item in items or ():
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise CLIError(f"{option} {item!r}: expected KEY=VALUE")
+        out[key.strip()] = yaml.safe_load(value)
+    return out
+
+
+def cmd_diagnose(args: argparse.Namespace) -> int:
+    import json
+
+    from . import diagnostics
+    from .io_utils import atomic_write_text
+    from .model import load_config
+
+    _set_threads(args.threads)
+    try:
+        indices = [int(i) for i in args.pairs.split(",") if i.strip()]
+    except ValueError as exc:
+        raise CLIError(f"--pairs must be comma-separated pair indices, got {args.pairs!r}") from exc
+    pairs = diagnostics.load_pairs(args.root, indices)
+    records = []
+
+    def emit(rec):
+        records.append(rec)
+        print(json.dumps(rec), flush=True)
+
+    if args.experiment == "direct":
+        lr = diagnostics.DIRECT_LR if args.lr is None else args.lr
+        emit(diagnostics.direct_optimisation(pairs, steps=args.steps, lr=lr, **_key_values(args.set, "--set")))
+    else:
+        fields = {"iters": args.iters, **_key_values(args.set_model, "--set-model")}
+        model = diagnostics.config_with(load_config(args.model), **fields)
+        lr = diagnostics.OVERFIT_LR if args.lr is None else args.lr
+        diagnostics.overfit(pairs, model, mode=args.mode, steps=args.steps, lr=lr, grad_clip=args.grad_clip,
+                            loss_kwargs=_key_values(args.set, "--set"), eval_every=args.eval_every, seed=args.seed,
+                            callback=emit)
+    if args.json:
+        atomic_write_text(Path(args.json), json.dumps(records, indent=2) + "\n")
     return 0
 
 
@@ -327,10 +386,37 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default="cpu", help="torch device (default: cpu)")
     p.set_defaults(func=cmd_submit)
 
-    from .demo import DemoConfig
+    p = sub.add_parser("diagnose", help="flow-learning experiments on labelled pairs (direct optimisation, overfitting)")
+    p.add_argument("experiment", choices=("direct", "overfit"),
+                   help="direct: optimise a free scene-flow field; overfit: train a network on the pairs")
+    p.add_argument("--root", required=True, help="KITTI Scene Flow 2015 folder with GT (e.g. <synthetic>/kitti2015)")
+    p.add_argument("--pairs", default="0", help="comma-separated pair indices (default: 0)")
+    p.add_argument("--steps", type=int, default=90, help="optimisation steps (default: 90)")
+    p.add_argument("--lr", type=float, help="learning rate (default: 0.05 direct, 2e-4 overfit)")
+    p.add_argument("--mode", choices=("selfsup", "supervised"), default="selfsup", help="overfit loss (default: selfsup)")
+    p.add_argument("--model", default="small", help="overfit: model preset or YAML (default: small)")
+    p.add_argument("--iters", type=int, default=4, help="overfit: GRU iterations (default: 4)")
+    p.add_argument("--grad-clip", type=float, default=1.0, help="overfit: gradient-norm clip, 0 = none (default: 1)")
+    p.add_argument("--eval-every", type=int, default=30, help="overfit: score every N steps (default: 30)")
+    p.add_argument("--seed", type=int, default=0, help="overfit: initialisation seed (default: 0)")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="loss argument (overfit: SelfSupSceneFlowLoss / SemiSupFinetuneLoss; direct: smooth_weight, "
+                        "ssim_weight, photometric), repeatable")
+    p.add_argument("--set-model", action="append", metavar="KEY=VALUE", help="overfit: model config field, repeatable")
+    p.add_argument("--threads", type=int, help="torch threads (default: torch's)")
+    p.add_argument("--json", help="also write all records to this JSON file")
+    p.set_defaults(func=cmd_diagnose)
+
+    from .demo import DEMO_PRESETS, DemoConfig
 
     p = sub.add_parser("demo", help="synthetic data -> self-supervised training -> KITTI-metric report (the main job)")
-    add_dataclass_arguments(p, DemoConfig)
+    p.add_argument("--preset", choices=sorted(DEMO_PRESETS), default="default",
+                   help="starting values of the options below ('long': about an hour on 2 cores); "
+                        "options given explicitly win")
+    add_dataclass_arguments(p, DemoConfig, skip=("preset", "train_overrides"), omit_unset=True)
+    p.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="training-config override after the demo's recipe, repeatable "
+                        "(e.g. --set loss.sf_smooth_weight=200 --set model.mask_init=default)")
     p.set_defaults(func=cmd_demo)
     return parser
 

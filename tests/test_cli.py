@@ -127,13 +127,14 @@ def test_demo_smoke(tmp_path):
     out = tmp_path / "demo"
     assert main(["demo", "--out-dir", str(out), "--height", "64", "--width", "192", "--num-sequences", "1",
                  "--frames-per-sequence", "3", "--num-eval-pairs", "2", "--train-steps", "2", "--iters", "2",
-                 "--threads", "2"]) == 0
+                 "--threads", "2", "--finetune-pairs", "1", "--finetune-steps", "1"]) == 0
     report = json.loads((out / "report.json").read_text())
-    for row in ("untrained", "baseline", "trained"):
+    for row in ("untrained", "baseline", "trained", "finetuned"):
         assert 0.0 <= report[row]["SF-all"] <= 100.0
-    assert report["training"]["steps"] == 2
+    assert report["training"]["steps"] == 2 and report["finetune"]["steps"] == 1
+    assert "update_block.sf_head" in report["training"]["gradients"]
     assert (out / "report.md").read_text().startswith("# raft_msf demo report")
-    for name in ("overview.png", "loss_curve.png"):
+    for name in ("overview.png", "loss_curve.png", "loss_terms.png"):
         assert (out / "pictures" / name).stat().st_size > 0
     assert any((out / "error_maps").iterdir())
     assert Path(report["training"]["weights"]).exists()
