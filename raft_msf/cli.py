@@ -300,6 +300,12 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise CLIError(f"--pairs must be comma-separated pair indices, got {args.pairs!r}") from exc
     pairs = diagnostics.load_pairs(args.root, indices)
+    held_out = None
+    if args.held_out:
+        try:
+            held_out = diagnostics.load_pairs(args.root, [int(i) for i in args.held_out.split(",") if i.strip()])
+        except ValueError as exc:
+            raise CLIError(f"--held-out: {exc}") from exc
     records = []
 
     def emit(rec):
@@ -315,7 +321,7 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
         lr = diagnostics.OVERFIT_LR if args.lr is None else args.lr
         diagnostics.overfit(pairs, model, mode=args.mode, steps=args.steps, lr=lr, grad_clip=args.grad_clip,
                             loss_kwargs=_key_values(args.set, "--set"), eval_every=args.eval_every, seed=args.seed,
-                            callback=emit)
+                            callback=emit, batch_size=args.batch_size, held_out=held_out)
     if args.json:
         atomic_write_text(Path(args.json), json.dumps(records, indent=2) + "\n")
     return 0
@@ -399,6 +405,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--grad-clip", type=float, default=1.0, help="overfit: gradient-norm clip, 0 = none (default: 1)")
     p.add_argument("--eval-every", type=int, default=30, help="overfit: score every N steps (default: 30)")
     p.add_argument("--seed", type=int, default=0, help="overfit: initialisation seed (default: 0)")
+    p.add_argument("--batch-size", type=int, help="overfit: pairs per step, taken in turn (default: all)")
+    p.add_argument("--held-out", help="overfit: comma-separated pairs also scored, never trained on")
     p.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="loss argument (overfit: SelfSupSceneFlowLoss / SemiSupFinetuneLoss; direct: smooth_weight, "
                         "ssim_weight, photometric), repeatable")

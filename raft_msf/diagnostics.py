@@ -76,8 +76,16 @@ class LabelledPairs:
     def width(self) -> int:
         return int(self.l1.shape[-1])
 
+    def __len__(self) -> int:
+        return int(self.l1.shape[0])
+
     def targets(self) -> FinetuneTargets:
         return FinetuneTargets(self.disp1, self.disp1_valid, self.disp2, self.disp2_valid, self.flow, self.flow_valid)
+
+    def subset(self, indices: Sequence[int]) -> "LabelledPairs":
+        """The pairs at ``indices`` (batch positions)."""
+        index = torch.as_tensor(list(indices), dtype=torch.long)
+        return LabelledPairs(*(getattr(self, f.name).index_select(0, index) for f in dataclasses.fields(self)))
 
 
 def load_pairs(root, indices: Sequence[int]) -> LabelledPairs:
@@ -192,6 +200,8 @@ def overfit(
     eval_every: int = 30,
     seed: int = 0,
     callback: Optional[Callable[[Dict[str, Any]], None]] = None,
+    batch_size: Optional[int] = None,
+    held_out: Optional[LabelledPairs] = None,
 ) -> List[Dict[str, Any]]:
     """Train a fresh network on ``pairs`` themselves and track the flow scores.
 
@@ -206,35 +216,47 @@ def overfit(
         eval_every: score every this many steps (and at step 0 and the last step).
         seed: torch seed of the initialisation.
         callback: called with each record as it is made (e.g. to print it).
+        batch_size: pairs per step (step k takes pairs k * batch_size ... cyclically); None: all.
+        held_out: other pairs, scored as well (``"held_out"`` in the records) but never trained on.
 
     Returns:
-        Records ``{"step", "Fl-all", "Fl-EPE", "mean_sf_m", "seconds", <loss terms>}``; the first
-        (step 0) also holds ``"zero_motion"``.
+        Records ``{"step", "Fl-all", "Fl-EPE", "mean_sf_m", "seconds", <loss terms>}`` on the
+        training pairs; the first (step 0) also holds ``"zero_motion"``.
     """
     if mode not in OVERFIT_MODES:
         raise ValueError(f"mode must be one of {OVERFIT_MODES}, got {mode!r}")
     if steps < 1 or eval_every < 1:
         raise ValueError(f"steps and eval_every must be >= 1, got {steps} and {eval_every}")
+    n = len(pairs)
+    batch_size = n if batch_size is None else int(batch_size)
+    if not 1 <= batch_size <= n:
+        raise ValueError(f"batch_size must be in [1, {n}] (the number of pairs), got {batch_size}")
     torch.manual_seed(seed)
     model = RAFTMSF.from_config(model_config)
     kwargs = dict(loss_kwargs or {})
     loss_fn = SelfSupSceneFlowLoss(**kwargs) if mode == "selfsup" else SemiSupFinetuneLoss(**kwargs)
     optimiser = torch.optim.Adam(model.parameters(), lr=lr)
-    images = StereoImages(pairs.l1, pairs.l2, pairs.r1, pairs.r2)
     records: List[Dict[str, Any]] = []
     start = time.perf_counter()
 
+    def predict(batch: LabelledPairs) -> Tensor:
+        with torch.no_grad():
+            return model(batch.l1, batch.l2, batch.K)
+
     def record(step: int, terms: Mapping[str, Tensor]) -> None:
         model.eval()
-        with torch.no_grad():
-            out = model(pairs.l1, pairs.l2, pairs.K)
-        model.train()
+        out = predict(pairs)
         rec: Dict[str, Any] = {"step": step, **flow_scores(out.flow[-1], pairs),
                                "mean_sf_m": float(out.sf[-1].norm(dim=1).mean()),
                                "seconds": time.perf_counter() - start}
+        if held_out is not None:
+            rec["held_out"] = flow_scores(predict(held_out).flow[-1], held_out)
+        model.train()
         rec.update({k: float(v) for k, v in terms.items()})
         if step == 0:
             rec["zero_motion"] = _zero_motion(pairs)
+            if held_out is not None:
+                rec["held_out_zero_motion"] = _zero_motion(held_out)
         records.append(rec)
         if callback is not None:
             callback(rec)
@@ -242,11 +264,13 @@ def overfit(
     record(0, {})
     model.train()
     for step in range(1, steps + 1):
+        batch = pairs if batch_size == n else pairs.subset([((step - 1) * batch_size + j) % n for j in range(batch_size)])
         if mode == "selfsup":
-            result = loss_fn(images, pairs.K, *run_selfsup_passes(model, images, pairs.K, pairs.K))
+            images = StereoImages(batch.l1, batch.l2, batch.r1, batch.r2)
+            result = loss_fn(images, batch.K, *run_selfsup_passes(model, images, batch.K, batch.K))
             total, terms = result.total, result.terms
         else:
-            total, terms = _supervised_loss(model, pairs, loss_fn)
+            total, terms = _supervised_loss(model, batch, loss_fn)
         optimiser.zero_grad()
         total.backward()
         if grad_clip:

@@ -96,5 +96,9 @@ def test_diagnose_command(pairs_root, tmp_path, capsys):
                  "--set-model", "iters=1", "--set-model", "mask_init=default", "--set", "sf_smooth_weight=0"]) == 0
     lines = capsys.readouterr().out.strip().splitlines()
     assert [json.loads(line)["step"] for line in lines] == [0, 1]
+    assert main(["diagnose", "overfit", "--root", str(pairs_root), "--pairs", "0,1", "--batch-size", "1",
+                 "--held-out", "1", "--steps", "1", "--set-model", "iters=1", "--mode", "supervised"]) == 0
+    last = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert set(last["held_out"]) == {"Fl-all", "Fl-EPE"}
     assert main(["diagnose", "direct", "--root", str(pairs_root), "--pairs", "x"]) == 2
     assert main(["diagnose", "direct", "--root", str(pairs_root), "--set", "nokey"]) == 2
