@@ -40,7 +40,7 @@ from .losses.selfsup import DEFAULT_SF_SMOOTH_WEIGHT
 from .losses.smoothness import edge_aware_smoothness_map
 from .model import RAFTMSF, RAFTMSFConfig
 
-__all__ = ["LabelledPairs", "load_pairs", "flow_scores", "direct_optimisation", "overfit", "config_with",
+__all__ = ["LabelledPairs", "load_pairs", "flow_scores", "direction_cosine", "direct_optimisation", "overfit", "config_with",
            "OVERFIT_MODES", "DIRECT_LR", "OVERFIT_LR"]
 
 #: Downsampling of the directly optimised field (the network's state lives at 1/8 as well).
@@ -128,6 +128,16 @@ def flow_scores(flow: Tensor, pairs: LabelledPairs) -> Dict[str, float]:
         count += float(valid.sum())
     count = max(count, 1.0)
     return {"Fl-all": 100.0 * outliers / count, "Fl-EPE": errors / count}
+
+
+def direction_cosine(sf_fwd: Tensor, sf_bwd: Tensor) -> float:
+    """Cosine of the mean forward and the mean backward scene flow (B, 3, H, W each).
+
+    About -1 when the two directions are told apart (static scenes: s_b = -s_f), about +1 for a
+    direction-blind network that predicts one motion for both orders of the images.
+    """
+    a, b = sf_fwd.mean(dim=(0, 2, 3)), sf_bwd.mean(dim=(0, 2, 3))
+    return float(torch.dot(a, b) / (a.norm() * b.norm()).clamp_min(1e-12))
 
 
 def _zero_motion(pairs: LabelledPairs) -> Dict[str, float]:
@@ -220,7 +230,8 @@ def overfit(
         held_out: other pairs, scored as well (``"held_out"`` in the records) but never trained on.
 
     Returns:
-        Records ``{"step", "Fl-all", "Fl-EPE", "mean_sf_m", "seconds", <loss terms>}`` on the
+        Records ``{"step", "Fl-all", "Fl-EPE", "mean_sf_m", "direction_cosine", "seconds", <loss
+        terms>}`` on the
         training pairs; the first (step 0) also holds ``"zero_motion"``.
     """
     if mode not in OVERFIT_MODES:
@@ -239,18 +250,19 @@ def overfit(
     records: List[Dict[str, Any]] = []
     start = time.perf_counter()
 
-    def predict(batch: LabelledPairs) -> Tensor:
+    def predict(batch: LabelledPairs):
         with torch.no_grad():
-            return model(batch.l1, batch.l2, batch.K)
+            return model.forward_bidirectional(batch.l1, batch.l2, batch.K)
 
     def record(step: int, terms: Mapping[str, Tensor]) -> None:
         model.eval()
-        out = predict(pairs)
+        out, back = predict(pairs)
         rec: Dict[str, Any] = {"step": step, **flow_scores(out.flow[-1], pairs),
                                "mean_sf_m": float(out.sf[-1].norm(dim=1).mean()),
+                               "direction_cosine": direction_cosine(out.sf[-1], back.sf[-1]),
                                "seconds": time.perf_counter() - start}
         if held_out is not None:
-            rec["held_out"] = flow_scores(predict(held_out).flow[-1], held_out)
+            rec["held_out"] = flow_scores(predict(held_out)[0].flow[-1], held_out)
         model.train()
         rec.update({k: float(v) for k, v in terms.items()})
         if step == 0:

@@ -6,6 +6,7 @@ p2' = pi(K (P2 + s_b)); samples are bilinear (``ops.bilinear_sample``):
     image       = mean_{O_f} rho(I_1, I_2(p1'))              + mean_{O_b} rho(I_2, I_1(p2'))
     points      = mean_{O_f} |P1 + s_f - P2(p1')| / (|P1| + eps) + mean_{O_b} |P2 + s_b - P1(p2')| / (|P2| + eps)
     smoothness  = mean(S_pix(s_f, I_1) / (|P1| + eps))       + mean(S_pix(s_b, I_2) / (|P2| + eps))
+    consistency = mean_{O_f} |s_f + s_b(p1')| / (|P1| + eps)  + mean_{O_b} |s_b + s_f(p2')| / (|P2| + eps)
 
 O_f = disocclusion(F_b) AND O_disp(t) AND inside(p1'), O_b likewise, with F the induced
 optical flows; each disocclusion mask has its own half-batch fallback before the AND.
@@ -17,6 +18,12 @@ the borders (the bilinear splat gives a border pixel more than half a pixel's ma
 own projection falls just outside). There the point term |P1 + s_f - 0| / |P1| ~ 1 pulls s_f
 towards -P1 and the image term compares with black; with the exact scene flow of a rendered
 scene those border rows alone gave a point loss of ~0.06 instead of ~0.
+The consistency term is not Self-Mono-SF's (it is weighted 0 unless asked for): with the frame
+convention of :mod:`raft_msf.data.synthetic` (P + s_f is the point at t+1 in the camera frame of
+t+1), the backward scene flow at the matching pixel is exactly -s_f for every point visible in
+both frames, static or moving. It ties the two directions together, so that a network cannot
+settle on one direction-blind motion (the same s for t -> t+1 and t+1 -> t, which the image term
+of the stronger direction can prefer; measured in docs/flow_learning.md).
 The smoothness mean runs over all pixels and the 3 scene-flow channels. Gradients reach
 d_1, d_2, s_f, s_b through the projection, the samples and the points; masks are detached.
 
@@ -50,6 +57,7 @@ class SceneFlowLossTerms(NamedTuple):
     image: Tensor
     points: Tensor
     smoothness: Tensor
+    consistency: Tensor
 
 
 def _one_direction(
@@ -58,23 +66,25 @@ def _one_direction(
     points_src: Tensor,
     points_tgt: Tensor,
     sf_src: Tensor,
+    sf_tgt: Tensor,
     coords_src: Tensor,
     mask_src: Tensor,
     ssim_weight: float,
     smooth_beta: float,
     photometric: Photometric,
-) -> Tuple[Tensor, Tensor, Tensor]:
-    """(image, points, smoothness) of one direction src -> tgt; coords_src = p' (B, 2, H, W)."""
-    # One sampling call for the target image and the target points: same coordinates.
-    samples, inside = ops.bilinear_sample(torch.cat([img_tgt, points_tgt], dim=1), coords_src)
-    img_warp, points_warp = samples[:, : img_tgt.shape[1]], samples[:, img_tgt.shape[1] :]
+) -> Tuple[Tensor, Tensor, Tensor, Tensor]:
+    """(image, points, smoothness, consistency) of one direction src -> tgt; coords_src = p' (B, 2, H, W)."""
+    # One sampling call for the target image, points and scene flow: same coordinates.
+    samples, inside = ops.bilinear_sample(torch.cat([img_tgt, points_tgt, sf_tgt], dim=1), coords_src)
+    img_warp, points_warp, sf_warp = samples.split([img_tgt.shape[1], 3, 3], dim=1)
     mask_src = mask_src & inside.bool()
     image = masked_mean(photometric_distance(img_src, img_warp, ssim_weight, photometric), mask_src)
     norm_src = points_src.norm(p=2, dim=1, keepdim=True) + POINT_NORM_EPS
     point_error = (points_src + sf_src - points_warp).norm(p=2, dim=1, keepdim=True) / norm_src
     points = masked_mean(point_error, mask_src)
     smoothness = (edge_aware_smoothness_map(sf_src, img_src, smooth_beta) / norm_src).mean()
-    return image, points, smoothness
+    consistency = masked_mean((sf_src + sf_warp).norm(p=2, dim=1, keepdim=True) / norm_src, mask_src)
+    return image, points, smoothness, consistency
 
 
 def scene_flow_loss(
@@ -93,7 +103,7 @@ def scene_flow_loss(
     baseline: float = KITTI_BASELINE_M,
     photometric: Photometric = "ssim_l1",
 ) -> SceneFlowLossTerms:
-    """Image, 3-D point and 3-D smoothness terms of the forward and backward scene flow.
+    """Image, 3-D point, 3-D smoothness and forward-backward consistency terms of both scene flows.
 
     Args:
         img1: (B, 3, H, W) left image at t, in [0, 1].
@@ -113,7 +123,7 @@ def scene_flow_loss(
             (:func:`raft_msf.losses.photometric.census_distance`).
 
     Returns:
-        SceneFlowLossTerms(image, points, smoothness), 0-dim tensors (sums of both directions).
+        SceneFlowLossTerms(image, points, smoothness, consistency), 0-dim tensors (sums of both directions).
     """
     check_map(img1, "img1", channels=3)
     check_same_shape(img1, img2, "img1", "img2")
@@ -145,6 +155,6 @@ def scene_flow_loss(
             check_mask(occ_disp2, img2, "occ_disp2")
             mask2 = mask2 & occ_disp2
 
-    fwd = _one_direction(img1, img2, points1, points2, sf_fwd, coords_fwd, mask1, ssim_weight, smooth_beta, photometric)
-    bwd = _one_direction(img2, img1, points2, points1, sf_bwd, coords_bwd, mask2, ssim_weight, smooth_beta, photometric)
+    fwd = _one_direction(img1, img2, points1, points2, sf_fwd, sf_bwd, coords_fwd, mask1, ssim_weight, smooth_beta, photometric)
+    bwd = _one_direction(img2, img1, points2, points1, sf_bwd, sf_fwd, coords_bwd, mask2, ssim_weight, smooth_beta, photometric)
     return SceneFlowLossTerms(*(f + b for f, b in zip(fwd, bwd)))

@@ -4,7 +4,7 @@ REFERENCE.md sections 4 and 4.6. For iteration i (0-based) of N, with the full-r
 (upsampled) predictions of that iteration:
 
     L_disp,i = sum_{t in {1, 2}} [ photo_d(t) + lambda_d_sm * S(d_l,t, I_l,t) / div_i ]
-    L_sf,i   = image + lambda_sf_pnt * points + lambda_sf_sm * smoothness_3d / div_i
+    L_sf,i   = image + lambda_sf_pnt * points + lambda_sf_sm * smoothness_3d / div_i + lambda_cons * consistency
     L_D = sum_i gamma^(N-i-1) L_disp,i       L_S = sum_i gamma^(N-i-1) L_sf,i
     total = L_S * (m / L_S) + L_D * (m / L_D),   m = max(L_D, L_S), magnitudes detached
 
@@ -14,7 +14,9 @@ the per-pyramid-level divisor carried over to iterations, so iteration 10 gets 1
 smoothness), 1 by default (the paper's equation); with ``smooth_reference_width`` = W_ref the
 smoothness terms are also multiplied by (W / W_ref)^2 (see the class). Constants: lambda_d_sm = 0.1,
 lambda_sf_pnt = 0.2, lambda_sf_sm = 200, gamma = 0.8, beta = 10, alpha = 0.85 (Self-Mono-SF
-losses.py, Bayrambai/raft-msf losses.py), all constructor arguments.
+losses.py, Bayrambai/raft-msf losses.py), all constructor arguments; lambda_cons = 0 (the
+forward-backward consistency of :func:`raft_msf.losses.scene_flow.scene_flow_loss` is not part of
+the published loss; the demo's recipe switches it on).
 
 Interface for the trainer::
 
@@ -33,7 +35,7 @@ entry per iteration, at the image resolution.
 
 ``LossOutput.terms`` (all detached 0-dim tensors, gamma-weighted sums over the iterations, before
 the lambda weights and the balancing, after the divisor and the resolution factor): ``total``, ``disp`` (L_D), ``sf`` (L_S),
-``disp_photo``, ``disp_smooth``, ``sf_image``, ``sf_points``, ``sf_smooth``.
+``disp_photo``, ``disp_smooth``, ``sf_image``, ``sf_points``, ``sf_smooth``, ``sf_consistency``.
 
 Ablations are switches of this one class (REFERENCE.md 11.4 anti-pattern 2): no points term
 (``sf_points_weight=0``), no occlusion masks (``use_occlusion=False``; the right-view
@@ -201,6 +203,8 @@ class SelfSupSceneFlowLoss(nn.Module):
         disp_smooth_weight: lambda_d_sm.
         sf_points_weight: lambda_sf_pnt (0 switches the 3-D point term off).
         sf_smooth_weight: lambda_sf_sm.
+        sf_consistency_weight: lambda_cons of the forward-backward scene-flow consistency
+            (0: off, the published loss).
         smooth_beta: edge sensitivity beta of both smoothness terms.
         gamma: per-iteration decay of the sequence weights gamma^(N-i-1).
         per_iteration_smooth_divisor: divide the smoothness terms of iteration i by 2^i
@@ -226,6 +230,7 @@ class SelfSupSceneFlowLoss(nn.Module):
         disp_smooth_weight: float = DEFAULT_DISP_SMOOTH_WEIGHT,
         sf_points_weight: float = DEFAULT_SF_POINTS_WEIGHT,
         sf_smooth_weight: float = DEFAULT_SF_SMOOTH_WEIGHT,
+        sf_consistency_weight: float = 0.0,
         smooth_beta: float = DEFAULT_SMOOTH_BETA,
         gamma: float = DEFAULT_GAMMA,
         per_iteration_smooth_divisor: bool = False,
@@ -239,6 +244,7 @@ class SelfSupSceneFlowLoss(nn.Module):
             ("disp_smooth_weight", disp_smooth_weight),
             ("sf_points_weight", sf_points_weight),
             ("sf_smooth_weight", sf_smooth_weight),
+            ("sf_consistency_weight", sf_consistency_weight),
         ):
             if value < 0:
                 raise ValueError(f"{name} must be >= 0, got {value}")
@@ -256,6 +262,7 @@ class SelfSupSceneFlowLoss(nn.Module):
         self.disp_smooth_weight = disp_smooth_weight
         self.sf_points_weight = sf_points_weight
         self.sf_smooth_weight = sf_smooth_weight
+        self.sf_consistency_weight = sf_consistency_weight
         self.smooth_beta = smooth_beta
         self.gamma = gamma
         self.per_iteration_smooth_divisor = per_iteration_smooth_divisor
@@ -268,6 +275,7 @@ class SelfSupSceneFlowLoss(nn.Module):
         return (
             f"ssim_weight={self.ssim_weight}, disp_smooth_weight={self.disp_smooth_weight}, "
             f"sf_points_weight={self.sf_points_weight}, sf_smooth_weight={self.sf_smooth_weight}, "
+            f"sf_consistency_weight={self.sf_consistency_weight}, "
             f"smooth_beta={self.smooth_beta}, gamma={self.gamma}, "
             f"per_iteration_smooth_divisor={self.per_iteration_smooth_divisor}, baseline={self.baseline}, "
             f"use_occlusion={self.use_occlusion}, smooth_reference_width={self.smooth_reference_width}, "
@@ -325,7 +333,7 @@ class SelfSupSceneFlowLoss(nn.Module):
         """
         n = self._check_predictions(images, fwd, bwd, disp_r1, disp_r2)
         check_intrinsics(K)
-        names = ("disp", "sf", "disp_photo", "disp_smooth", "sf_image", "sf_points", "sf_smooth")
+        names = ("disp", "sf", "disp_photo", "disp_smooth", "sf_image", "sf_points", "sf_smooth", "sf_consistency")
         sums = {name: images.left1.new_zeros(()) for name in names}
         resolution = 1.0
         if self.smooth_reference_width is not None:
@@ -360,12 +368,14 @@ class SelfSupSceneFlowLoss(nn.Module):
             sf_smooth = sf.smoothness / divisor
             parts = {
                 "disp": disp_photo + self.disp_smooth_weight * disp_smooth,
-                "sf": sf.image + self.sf_points_weight * sf.points + self.sf_smooth_weight * sf_smooth,
+                "sf": sf.image + self.sf_points_weight * sf.points + self.sf_smooth_weight * sf_smooth
+                + self.sf_consistency_weight * sf.consistency,
                 "disp_photo": disp_photo,
                 "disp_smooth": disp_smooth,
                 "sf_image": sf.image,
                 "sf_points": sf.points,
                 "sf_smooth": sf_smooth,
+                "sf_consistency": sf.consistency,
             }
             for name in names:
                 sums[name] = sums[name] + weight * parts[name]

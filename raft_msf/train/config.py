@@ -102,6 +102,7 @@ class LossConfig:
     disp_smooth_weight: float = 0.1
     sf_points_weight: float = 0.2
     sf_smooth_weight: float = 200.0
+    sf_consistency_weight: float = 0.0  # forward-backward scene-flow consistency (not in the paper's loss)
     smooth_beta: float = 10.0
     gamma: float = 0.8
     per_iteration_smooth_divisor: bool = False  # True: the release's 2^ii smoothness divisor (REFERENCE §3.6 item 2)

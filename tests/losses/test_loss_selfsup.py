@@ -57,20 +57,37 @@ def test_gt_predictions_score_lower_than_perturbed(plane_scene):
     right = loss_fn(*_scene_inputs(plane_scene))
     wrong = loss_fn(*_scene_inputs(plane_scene, perturb=0.1))
     assert right.terms["sf_points"] < 1e-7
+    assert right.terms["sf_consistency"] < 1e-7  # the backward scene flow of a rigid translation is -s_f
+    assert wrong.terms["sf_consistency"] > 1e-3
     assert right.terms["disp_smooth"] == 0 and right.terms["sf_smooth"] == 0
     assert wrong.total > 2 * right.total
     # Balancing: total = 2 * max(L_D, L_S) in value.
     expected = 2 * torch.maximum(right.terms["disp"], right.terms["sf"])
     assert torch.isclose(right.total, expected)
-    assert set(right.terms) == {"total", "disp", "sf", "disp_photo", "disp_smooth", "sf_image", "sf_points", "sf_smooth"}
+    assert set(right.terms) == {"total", "disp", "sf", "disp_photo", "disp_smooth", "sf_image", "sf_points", "sf_smooth",
+                                "sf_consistency"}
     assert all(not v.requires_grad for v in right.terms.values())
 
 
 def test_terms_combine_with_the_constructor_weights(plane_scene):
-    loss_fn = SelfSupSceneFlowLoss(disp_smooth_weight=0.3, sf_points_weight=0.7, sf_smooth_weight=11.0)
+    loss_fn = SelfSupSceneFlowLoss(disp_smooth_weight=0.3, sf_points_weight=0.7, sf_smooth_weight=11.0,
+                                   sf_consistency_weight=0.9)
     t = loss_fn(*_scene_inputs(plane_scene, perturb=0.05)).terms
     assert torch.isclose(t["disp"], t["disp_photo"] + 0.3 * t["disp_smooth"])
-    assert torch.isclose(t["sf"], t["sf_image"] + 0.7 * t["sf_points"] + 11.0 * t["sf_smooth"])
+    assert torch.isclose(t["sf"], t["sf_image"] + 0.7 * t["sf_points"] + 11.0 * t["sf_smooth"] + 0.9 * t["sf_consistency"])
+    default = SelfSupSceneFlowLoss()(*_scene_inputs(plane_scene, perturb=0.05)).terms
+    assert default["sf_consistency"] > 0  # logged, but weighted 0 in the published loss
+    assert torch.isclose(default["sf"], default["sf_image"] + 0.2 * default["sf_points"] + 200 * default["sf_smooth"])
+
+
+def test_consistency_penalises_a_direction_blind_scene_flow(plane_scene):
+    # The failure it guards against (docs/flow_learning.md): the same scene flow for t -> t+1 and
+    # t+1 -> t. Opposite flows at matching pixels cost nothing, equal ones cost 2|s| / |P|.
+    images, K, fwd, bwd, r1, r2 = _scene_inputs(plane_scene, iters=1)
+    loss_fn = SelfSupSceneFlowLoss(sf_consistency_weight=1.0)
+    exact = loss_fn(images, K, fwd, bwd, r1, r2).terms["sf_consistency"]
+    blind = loss_fn(images, K, fwd, _Pred(bwd.disp, [-s for s in bwd.sf]), r1, r2).terms["sf_consistency"]
+    assert exact < 1e-7 and blind > 1e-2
 
 
 def test_sequence_weighting_of_identical_iterations(plane_scene):
