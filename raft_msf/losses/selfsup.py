@@ -85,6 +85,8 @@ DEFAULT_SF_POINTS_WEIGHT = 0.2
 DEFAULT_SF_SMOOTH_WEIGHT = 200.0
 #: The release divides the smoothness terms of iteration i by SMOOTH_DIVISOR_BASE ** i.
 SMOOTH_DIVISOR_BASE = 2.0
+#: How L_D and L_S are combined: max-balancing (the paper) or a plain sum.
+BALANCE_MODES = ("max", "none")
 #: Image width of the paper's training crops (256 x 832), the reference of ``smooth_reference_width``.
 PAPER_TRAIN_WIDTH = 832
 
@@ -219,6 +221,8 @@ class SelfSupSceneFlowLoss(nn.Module):
             low-resolution run much harder than the paper's 832-pixel-wide training
             (6.8x at W = 320). ``PAPER_TRAIN_WIDTH`` (832) keeps the paper's balance at any
             width; ``None`` (default) applies the weights as given, per pixel.
+        balance: ``"max"`` rescales L_D and L_S to the larger of the two at every step
+            (Self-Mono-SF, RAFT-MSF); ``"none"`` adds them with weight 1 each.
         sf_photometric: distance of the scene-flow image term: ``"ssim_l1"`` (Self-Mono-SF,
             RAFT-MSF) or ``"census"`` (soft ternary census, UnFlow / Multi-Mono-SF). The stereo
             (disparity) term always uses SSIM + L1.
@@ -238,6 +242,7 @@ class SelfSupSceneFlowLoss(nn.Module):
         use_occlusion: bool = True,
         smooth_reference_width: Optional[float] = None,
         sf_photometric: Photometric = "ssim_l1",
+        balance: str = "max",
     ) -> None:
         super().__init__()
         for name, value in (
@@ -256,6 +261,8 @@ class SelfSupSceneFlowLoss(nn.Module):
             raise ValueError(f"baseline must be > 0, got {baseline}")
         if smooth_reference_width is not None and not smooth_reference_width > 0:
             raise ValueError(f"smooth_reference_width must be > 0 or None, got {smooth_reference_width}")
+        if balance not in BALANCE_MODES:
+            raise ValueError(f"balance must be one of {BALANCE_MODES}, got {balance!r}")
         if sf_photometric not in PHOTOMETRIC_KINDS:
             raise ValueError(f"sf_photometric must be one of {PHOTOMETRIC_KINDS}, got {sf_photometric!r}")
         self.ssim_weight = ssim_weight
@@ -270,6 +277,7 @@ class SelfSupSceneFlowLoss(nn.Module):
         self.use_occlusion = use_occlusion
         self.smooth_reference_width = smooth_reference_width
         self.sf_photometric = sf_photometric
+        self.balance = balance
 
     def extra_repr(self) -> str:
         return (
@@ -279,7 +287,7 @@ class SelfSupSceneFlowLoss(nn.Module):
             f"smooth_beta={self.smooth_beta}, gamma={self.gamma}, "
             f"per_iteration_smooth_divisor={self.per_iteration_smooth_divisor}, baseline={self.baseline}, "
             f"use_occlusion={self.use_occlusion}, smooth_reference_width={self.smooth_reference_width}, "
-            f"sf_photometric={self.sf_photometric!r}"
+            f"sf_photometric={self.sf_photometric!r}, balance={self.balance!r}"
         )
 
     def _check_predictions(
@@ -379,6 +387,9 @@ class SelfSupSceneFlowLoss(nn.Module):
             }
             for name in names:
                 sums[name] = sums[name] + weight * parts[name]
-        total = balance_by_max(sums["disp"], sums["sf"])
+        if self.balance == "max":
+            total = balance_by_max(sums["disp"], sums["sf"])
+        else:
+            total = sums["disp"] + sums["sf"]
         terms = {"total": total.detach(), **{name: value.detach() for name, value in sums.items()}}
         return LossOutput(total, terms)

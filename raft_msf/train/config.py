@@ -110,6 +110,7 @@ class LossConfig:
     use_occlusion: bool = True
     smooth_reference_width: Optional[float] = None  # 832: smoothness scaled by (W/832)^2, the paper's balance at any width
     sf_photometric: Literal["ssim_l1", "census"] = "ssim_l1"  # scene-flow image term: Self-Mono-SF's or a soft census
+    balance: Literal["max", "none"] = "max"  # L_D, L_S rescaled to the larger (the paper) or summed
 
 
 @dataclass

@@ -202,3 +202,13 @@ def test_bad_inputs_raise(plane_scene):
         StereoImages(images.left1, images.left2[..., :-1], images.right1, images.right2)
     with pytest.raises(ValueError, match="sf_points_weight"):
         SelfSupSceneFlowLoss(sf_points_weight=-1.0)
+
+
+def test_balance_none_adds_the_two_losses(plane_scene):
+    inputs = _scene_inputs(plane_scene, iters=2, perturb=0.05)
+    plain = SelfSupSceneFlowLoss(balance="none")(*inputs)
+    balanced = SelfSupSceneFlowLoss()(*inputs)
+    assert torch.isclose(plain.total, plain.terms["disp"] + plain.terms["sf"])
+    assert torch.isclose(balanced.total, 2 * torch.maximum(balanced.terms["disp"], balanced.terms["sf"]))
+    with pytest.raises(ValueError, match="balance"):
+        SelfSupSceneFlowLoss(balance="mean")
