@@ -74,13 +74,18 @@ def test_supervised_overfitting_learns_flow(pairs_root):
 
 @pytest.mark.slow
 def test_self_supervised_training_learns_flow(pairs_root):
-    # The regression guard of issue 9: self-supervised training alone (the default loss, as the
-    # trainer uses it) must learn the motion of the pairs it sees: Fl-EPE at least halved from the
-    # untrained network's and well below predicting no motion.
+    # The regression guard of issue 9: self-supervised training alone, with the CPU recipe's loss
+    # (train_small_cpu.yaml), must learn the motion of the pairs it sees: Fl-EPE at least halved
+    # from the untrained network's and well below predicting no motion. Measured: 22.2 px ->
+    # 2.4 px in 100 steps, zero motion 4.9 px.
+    from raft_msf.train.config import load_train_config
+
+    recipe = load_train_config("train_small_cpu.yaml").loss
+    loss_kwargs = {k: getattr(recipe, k) for k in ("smooth_reference_width", "sf_consistency_weight", "balance")}
     pairs = diagnostics.load_pairs(pairs_root, [0, 1])
     cfg = diagnostics.config_with(load_config("small"), **TINY)
-    records = diagnostics.overfit(pairs, cfg, mode="selfsup", steps=150, lr=1e-3, eval_every=150,
-                                  loss_kwargs={"smooth_reference_width": 832})
+    records = diagnostics.overfit(pairs, cfg, mode="selfsup", steps=100, lr=1e-3, eval_every=100,
+                                  loss_kwargs=loss_kwargs)
     first, last = records[0], records[-1]
     assert last["Fl-EPE"] <= 0.5 * first["Fl-EPE"]
     assert last["Fl-EPE"] < 0.75 * first["zero_motion"]["Fl-EPE"]

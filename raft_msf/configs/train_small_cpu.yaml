@@ -1,7 +1,8 @@
 # CPU demo: the small model on the synthetic KITTI-format world, a few hundred steps in minutes on 2 cores.
 #   raft-msf make-synthetic data/synthetic           (128x416 images; writes data/synthetic/raw/train_files.txt)
 #   raft-msf train --config raft_msf/configs/train_small_cpu.yaml
-# Same recipe as train_kitti_selfsup.yaml, scaled down: small model, 64x208 training resolution, 4 iterations.
+# Scaled down from train_kitti_selfsup.yaml (small model, 64x208 training resolution, 4 iterations), with the CPU
+# recipe of docs/flow_learning.md: the loss switches below and a higher learning rate.
 data:
   root: data/synthetic/raw
   split_file: train_files.txt
@@ -13,8 +14,12 @@ augmentation:
   enabled: true
   output_size: [64, 208]             # half of the 128x416 synthetic frames
 model: model_small.yaml
+loss:                                # the CPU recipe (docs/flow_learning.md); the paper's loss is train_kitti_selfsup.yaml
+  smooth_reference_width: 832        # smoothness at the paper's balance for this width: x (W/832)^2
+  sf_consistency_weight: 1.0         # forward-backward scene-flow consistency: no direction-blind motion
+  balance: none                      # L_D + L_S (the paper max-balances them)
 optim:
-  lr: 2.0e-4
+  lr: 4.0e-4
   milestones: [200, 260]
   lr_gamma: 0.5
   grad_clip: 1.0
