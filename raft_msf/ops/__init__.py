@@ -6,12 +6,18 @@ Every op runs the C++ CPU kernels for CPU tensors and the pure-torch reference
 
 from ._dispatch import reference_mode, set_reference_mode, use_reference
 from .correlation import AlternateCorrBlock, CorrBlock, corr_lookup, corr_lookup_alt, corr_pyramid
+from .correlation1d import AlternateCorrBlock1D, CorrBlock1D, corr1d_lookup, corr1d_lookup_alt, corr1d_pyramid
 from .warping import bilinear_sample, forward_splat, project_scene_flow, warp_by_scene_flow
 
 __all__ = [
     "AlternateCorrBlock",
+    "AlternateCorrBlock1D",
     "CorrBlock",
+    "CorrBlock1D",
     "bilinear_sample",
+    "corr1d_lookup",
+    "corr1d_lookup_alt",
+    "corr1d_pyramid",
     "corr_lookup",
     "corr_lookup_alt",
     "corr_pyramid",

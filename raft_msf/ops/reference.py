@@ -255,3 +255,75 @@ def forward_splat(flow: Tensor, values: Optional[Tensor] = None) -> Tensor:
             contribution = flat_values * (wx * wy * inside).unsqueeze(1)
             out = out.scatter_add(2, index.unsqueeze(1).expand(b, c, h * w), contribution)
     return out.view(b, c, h, w)
+
+
+# --------------------------------------------------------------------------------------------
+# 1-D (stereo) correlation: RAFT-Stereo (princeton-vl/RAFT-Stereo core/corr.py CorrBlock1D)
+# --------------------------------------------------------------------------------------------
+
+__all__ += ["corr1d_pyramid", "corr1d_lookup", "corr1d_lookup_alt"]
+
+
+def corr1d_pyramid(fmap1: Tensor, fmap2: Tensor, num_levels: int = 4, scale: Optional[float] = None) -> List[Tensor]:
+    """Row-wise (epipolar) correlation volume and its pooled levels, RAFT-Stereo's CorrBlock1D.
+
+    Args:
+        fmap1: (B, C, H, W1) left features.
+        fmap2: (B, C, H, W2) right features (same B, C, H).
+        num_levels: number of levels L (>= 1).
+        scale: factor applied to the dot products; ``None`` means 1/sqrt(C).
+
+    Returns:
+        L tensors, level l of shape (B*H*W1, W2 >> l): level 0 [(b*H + h)*W1 + i, j] =
+        scale * <fmap1[b, :, h, i], fmap2[b, :, h, j]> (same row only), level l the average
+        pool by 2 of level l-1 (RAFT-Stereo's avg_pool2d([1, 2]); floor on odd widths).
+        RAFT-Stereo builds one extra (unused) level; it is not built here.
+    """
+    b, c, h, w1 = fmap1.shape
+    w2 = fmap2.shape[-1]
+    if scale is None:
+        scale = 1.0 / math.sqrt(c)
+    corr = torch.matmul(fmap1.permute(0, 2, 3, 1), fmap2.permute(0, 2, 1, 3)) * scale  # (B, H, W1, W2)
+    corr = corr.reshape(b * h * w1, 1, 1, w2)
+    levels = [corr.reshape(b * h * w1, w2)]
+    for level in range(1, num_levels):
+        corr = F.avg_pool2d(corr, [1, 2], stride=[1, 2])
+        levels.append(corr.reshape(b * h * w1, w2 >> level))  # explicit sizes: -1 fails for B = 0
+    return levels
+
+
+def corr1d_lookup(pyramid: List[Tensor], coords: Tensor, radius: int) -> Tensor:
+    """Radius-r linear lookup along the row in every level of a 1-D correlation pyramid.
+
+    Args:
+        pyramid: L tensors (B*H*W1, W2 >> l) from :func:`corr1d_pyramid`.
+        coords: (B, 1 or 2, H, W1); channel 0 is the lookup centre x in level-0 pixels, a
+            second channel (y) is ignored, as RAFT-Stereo reads ``coords[:, :1]``.
+        radius: r >= 0; K = 2r + 1 taps per level.
+
+    Returns:
+        (B, L*K, H, W1): channel l*K + a holds level l at x / 2^l + a - r (offsets ascending,
+        level-major), linear interpolation with align_corners=True pixel semantics, zero
+        outside the row. RAFT-Stereo samples the (N, 1, 1, w) level with grid_sample at y = 0;
+        this is the same operator written in pixel units (finite for width-1 levels and for
+        NaN/Inf centres, which sample zeros).
+    """
+    b, _, h, w1 = coords.shape
+    n = b * h * w1
+    k = 2 * radius + 1
+    offsets = torch.arange(-radius, radius + 1, dtype=coords.dtype, device=coords.device)
+    centre = coords[:, 0].reshape(n, 1)
+    row_y = centre.new_zeros(n, k)  # the level is one row: y = 0
+    out = []
+    for level, corr in enumerate(pyramid):
+        w = corr.shape[-1]
+        sampled = _sample_flat(corr.reshape(n, 1, w), 1, w, centre / 2**level + offsets, row_y)
+        out.append(sampled.view(b, h, w1, k))
+    return torch.cat(out, dim=-1).permute(0, 3, 1, 2).contiguous()
+
+
+def corr1d_lookup_alt(
+    fmap1: Tensor, fmap2: Tensor, coords: Tensor, num_levels: int = 4, radius: int = 4, scale: Optional[float] = None
+) -> Tensor:
+    """The on-the-fly 1-D lookup: by definition ``corr1d_lookup(corr1d_pyramid(...), coords, radius)``."""
+    return corr1d_lookup(corr1d_pyramid(fmap1, fmap2, num_levels, scale), coords, radius)
