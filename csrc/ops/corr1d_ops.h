@@ -52,12 +52,14 @@
 //
 // corr1d_lookup_alt(fmap1, fmap2, coords, num_levels, radius, scale) -> Tensor
 //   Same output as corr1d_lookup(corr1d_pyramid(fmap1, fmap2, num_levels, scale), coords, radius)
-//   with B, H, W1 from fmap1, computed on the fly against fmap2 average-pooled by 2 along W
-//   (K+1 dot products per level and query); memory O(B*C*H*W).
+//   with B, H, W1 from fmap1, without storing the volume: each thread builds the levels of one
+//   image row at a time (a (W1, W2) GEMM tile and its pools), looks that row's queries up and
+//   drops the tile. Extra memory O(threads * W1 * W2) instead of O(B*H*W1*W2).
 //
 // _corr1d_lookup_alt_backward(grad, fmap1, fmap2, coords, num_levels, radius, scale, need_fmap1,
 //                             need_fmap2, need_coords) -> (Tensor, Tensor, Tensor)
-//   (grad_fmap1, grad_fmap2, grad_coords); zeros for a gradient not asked for. A query only
-//   touches its own image row of both maps, so work is split by rows: every output element
-//   is written by one thread, no buffers or atomics, the same bits for any thread count.
+//   (grad_fmap1, grad_fmap2, grad_coords); zeros for a gradient not asked for. The feature
+//   gradients are _corr1d_block_backward's with this one lookup; the coords gradient rebuilds
+//   the row tiles. Split by image rows, every output element has one writer: no buffers or
+//   atomics, the same bits for any thread count.
 #pragma once

@@ -239,8 +239,9 @@ def corr1d_lookup_alt(
     """The lookup of :func:`corr1d_lookup` computed without the volume (RAFT-Stereo's "alt").
 
     Equal (up to rounding) to ``corr1d_lookup(corr1d_pyramid(fmap1, fmap2, num_levels, scale),
-    coords, radius)``: correlation is linear in fmap2, so level l is computed as dot products
-    of fmap1 with fmap2 average-pooled by 2 along W l times, K+1 per level and query pixel.
+    coords, radius)``. On the CPU each thread builds the levels of one image row at a time (one
+    (W1, W2) GEMM tile and its pools), looks the row's pixels up and drops the tile, so the
+    extra memory is O(threads * W1 * W2) instead of the volume's O(B*H*W1*W2).
 
     Args:
         fmap1: (Tensor[B, C, H, W1]), fmap2: (Tensor[B, C, H, W2]) feature maps.
@@ -249,7 +250,7 @@ def corr1d_lookup_alt(
 
     Returns:
         (Tensor[B, L*K, H, W1]) in RAFT-Stereo's channel order. Differentiable in fmap1, fmap2
-        and the x channel of coords; memory O(B*C*H*W) in forward and backward.
+        and the x channel of coords; no volume-sized buffer in forward or backward.
     """
     _check_fmaps(fmap1, fmap2, num_levels)
     _check_coords(coords, fmap1.shape[0], fmap1.shape[2], fmap1.shape[3])
@@ -473,8 +474,8 @@ class AlternateCorrBlock1D:
     """Twin of :class:`CorrBlock1D` that never stores the volume (RAFT-Stereo's "alt").
 
     Same arguments, output and gradients as :class:`CorrBlock1D`; each call runs
-    :func:`corr1d_lookup_alt` (K+1 dot products per level and pixel against fmap2 pooled by 2
-    along W; memory O(B*C*H*W)). RAFT-Stereo's ``PytorchAlternateCorrBlock1D`` samples fmap2 at
+    :func:`corr1d_lookup_alt` (the volume one image row at a time, never all of it: about the
+    cost of a build per call, for O(threads * W1 * W2) extra memory). RAFT-Stereo's ``PytorchAlternateCorrBlock1D`` samples fmap2 at
     the y of coords, which its model keeps at the pixel's own row; this block always uses the
     pixel's own row (as ``CorrBlock1D`` does) and ignores y.
     """

@@ -442,3 +442,20 @@ class TestOps:
             assert_close(out, ref, scale=10)
             for a, r in zip(_grads([out], (f1, f2), [w]), gr):
                 assert_close(a, r, scale=10)
+
+
+@pytest.mark.slow
+def test_benchmark_quick_runs(tmp_path):
+    """benchmarks/corr_lookup_1d.py --quick: checks every case against RAFT-Stereo, writes its JSON."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    out = tmp_path / "r.json"
+    res = subprocess.run(
+        [sys.executable, str(root / "benchmarks" / "corr_lookup_1d.py"), "--quick", "--out", str(out)],
+        capture_output=True, text=True, timeout=300, cwd=root,
+    )
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert out.is_file() and "train_step_fused" in out.read_text()

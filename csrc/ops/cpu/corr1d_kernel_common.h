@@ -1,5 +1,5 @@
 // Shared pieces of the 1-D (stereo) correlation CPU kernels, on top of the 2-D ones
-// (corr_kernel_common.h: the NaN-safe window, the lattice range, dot/axpy, empty_big).
+// (corr_kernel_common.h: the NaN-safe window, the lattice range, empty_big).
 //
 // A 1-D lookup is RAFT-Stereo's: a volume row of width w viewed as an (1, w) map sampled at
 // y = 0, so its window is exactly the 2-D window of a height-1 map (make_window with y = 0;
@@ -9,8 +9,10 @@
 #pragma once
 
 #include <ATen/ATen.h>
+#include <ATen/OpMathType.h>
 
 #include <cstdint>
+#include <tuple>
 #include <vector>
 
 #include "checks.h"
@@ -74,6 +76,84 @@ inline void unpool_lattice_add(const acc_t* g, int64_t x0, int64_t lo, int64_t h
   }
 }
 
+// Coarser levels of `count` consecutive query rows: level l row j = mean of level l-1 entries
+// 2j, 2j+1 (RAFT-Stereo's avg_pool2d([1, 2]), floor). lv[l] points at the first row's level l.
+template <typename scalar_t>
+inline void pool_query_rows(const std::vector<scalar_t*>& lv, const std::vector<int64_t>& ws, int64_t count) {
+  using acc_t = at::opmath_type<scalar_t>;
+  for (int64_t n = 0; n < count; ++n) {
+    for (size_t l = 1; l < lv.size(); ++l) {
+      const scalar_t* src = lv[l - 1] + n * ws[l - 1];
+      scalar_t* d = lv[l] + n * ws[l];
+      for (int64_t j = 0; j < ws[l]; ++j)
+        d[j] = static_cast<scalar_t>((static_cast<acc_t>(src[2 * j]) + static_cast<acc_t>(src[2 * j + 1])) * acc_t(0.5));
+    }
+  }
+}
+
+// Lattice values v[i] = row[x0 + i], i in [0, K], zero outside [0, w).
+template <typename scalar_t, typename acc_t>
+inline void read_lattice(const scalar_t* row, int64_t w, const Window<acc_t>& win, int64_t K1, acc_t* v) {
+  if (win.x0 >= 0 && win.x0 + K1 <= w) {
+    const scalar_t* r = row + win.x0;
+    for (int64_t i = 0; i < K1; ++i) v[i] = static_cast<acc_t>(r[i]);
+    return;
+  }
+  int64_t lo, hi;
+  corr::lattice_range(win.x0, w, K1, lo, hi);
+  for (int64_t i = 0; i < K1; ++i) v[i] = (i >= lo && i < hi) ? static_cast<acc_t>(row[win.x0 + i]) : acc_t(0);
+}
+
+// The lookup of one query at centre x: rows[l] is its level-l row (width ws[l]); writes
+// out[(l*K + a) * stride]. v: K+1 scratch values.
+template <typename scalar_t, typename acc_t>
+inline void lookup_query(const scalar_t* const* rows, const int64_t* ws, int64_t L, acc_t x, int64_t radius,
+                         scalar_t* out, int64_t stride, acc_t* v) {
+  const int64_t K = 2 * radius + 1;
+  for (int64_t l = 0; l < L; ++l) {
+    const acc_t inv = acc_t(1) / static_cast<acc_t>(int64_t(1) << l);
+    const auto win = corr1d::make_window<acc_t>(x * inv, ws[l], radius);
+    scalar_t* o = out + l * K * stride;
+    if (!win.active) {
+      for (int64_t a = 0; a < K; ++a) o[a * stride] = scalar_t(0);
+      continue;
+    }
+    corr1d::read_lattice(rows[l], ws[l], win, K + 1, v);
+    corr1d::combine_window(v, win, K, o, stride);
+  }
+}
+
+// d/dx of sum_c G[c * stride] out[c] for one query (the coords gradient), rows as in lookup_query.
+template <typename scalar_t, typename acc_t>
+inline acc_t lookup_query_coords_grad(const scalar_t* const* rows, const int64_t* ws, int64_t L, acc_t x,
+                                      int64_t radius, const scalar_t* G, int64_t stride, acc_t* v) {
+  const int64_t K = 2 * radius + 1;
+  acc_t gx = 0;
+  for (int64_t l = 0; l < L; ++l) {
+    const acc_t inv = acc_t(1) / static_cast<acc_t>(int64_t(1) << l);
+    const auto win = corr1d::make_window<acc_t>(x * inv, ws[l], radius);
+    if (!win.active) continue;
+    corr1d::read_lattice(rows[l], ws[l], win, K + 1, v);
+    gx += corr1d::window_coords_grad(G + l * K * stride, stride, v, K) * inv;
+  }
+  return gx;
+}
+
+// dst (W1, W2) = scale * fmap1[b, :, h, :]^T fmap2[b, :, h, :]: the volume slice of image row
+// (b, h), one GEMM (fmap1 read through a transposed view, scale as alpha). Call inside a
+// parallel region under an at::ThreadLocalStateGuard.
+inline void row_correlation(const at::Tensor& fmap1, const at::Tensor& fmap2, int64_t b, int64_t h, double scale,
+                            at::Tensor& dst) {
+  at::addmm_out(dst, dst, fmap1.select(0, b).select(1, h).t(), fmap2.select(0, b).select(1, h), /*beta=*/0,
+                /*alpha=*/scale);
+}
+
+// CorrBlock1D's deferred backward (contract: ../corr1d_ops.h, _corr1d_block_backward);
+// also the feature backward of the on-the-fly lookup (one lookup). In corr1d_pyramid_kernel.cpp.
+std::tuple<at::Tensor, at::Tensor> block_backward(at::TensorList grads, at::TensorList coords, const at::Tensor& fmap1,
+                                                  const at::Tensor& fmap2, int64_t num_levels, int64_t radius,
+                                                  double scale, bool need_fmap1, bool need_fmap2);
+
 // Shape checks of a feature-map pair (B, C, H, W1), (B, C, H, W2) for num_levels levels.
 inline void check_fmaps(const at::Tensor& fmap1, const at::Tensor& fmap2, int64_t num_levels) {
   RAFT_MSF_CHECK_DIM(fmap1, 4, "fmap1", "(B, C, H, W1)");
@@ -109,32 +189,6 @@ inline void check_coords(const at::Tensor& coords, const at::Tensor& like, const
 inline void check_radius(int64_t radius) {
   TORCH_CHECK(radius >= 0, "radius must be >= 0, got ", radius);
   TORCH_CHECK(radius <= 64, "radius must be <= 64, got ", radius);
-}
-
-// fmap2 (B, C, H, W) average-pooled by 2 along W (floor) l times, l = 0..num_levels-1,
-// each as channels-last (B, H, W >> l, C) contiguous.
-inline std::vector<at::Tensor> pooled_rows_channels_last(const at::Tensor& fmap2, int64_t num_levels) {
-  std::vector<at::Tensor> out;
-  out.reserve(num_levels);
-  at::Tensor cur = fmap2;
-  for (int64_t l = 0; l < num_levels; ++l) {
-    if (l) cur = at::avg_pool2d(cur, {1, 2}, {1, 2});
-    out.push_back(cur.permute({0, 2, 3, 1}).contiguous());
-  }
-  return out;
-}
-
-// grad_fmap2 (B, C, H, W) += adjoint of "pool by 2 along W, l times" of grad_pooled (B, C, H, W >> l):
-// each of the 2^l source columns of a pooled column gets its gradient / 2^l (floor-dropped ones none).
-inline void unpool_rows_add(at::Tensor& grad_fmap2, const at::Tensor& grad_pooled, int64_t level) {
-  if (level == 0) {
-    grad_fmap2.add_(grad_pooled);
-    return;
-  }
-  const int64_t s = int64_t(1) << level;
-  const int64_t B = grad_pooled.size(0), C = grad_pooled.size(1), H = grad_pooled.size(2), w = grad_pooled.size(3);
-  at::Tensor up = grad_pooled.reshape({B, C, H, w, 1}).expand({B, C, H, w, s}).reshape({B, C, H, w * s});
-  grad_fmap2.narrow(3, 0, w * s).add_(up, 1.0 / static_cast<double>(s));
 }
 
 }  // namespace corr1d

@@ -39,19 +39,6 @@ void check_lookup_args(at::TensorList pyramid, const at::Tensor& coords, int64_t
   }
 }
 
-// Lattice values v[i] = row[x0 + i], i in [0, K], zero outside [0, w).
-template <typename scalar_t, typename acc_t>
-inline void read_lattice(const scalar_t* row, int64_t w, const corr::Window<acc_t>& win, int64_t K1, acc_t* v) {
-  if (win.x0 >= 0 && win.x0 + K1 <= w) {
-    const scalar_t* r = row + win.x0;
-    for (int64_t i = 0; i < K1; ++i) v[i] = static_cast<acc_t>(r[i]);
-    return;
-  }
-  int64_t lo, hi;
-  corr::lattice_range(win.x0, w, K1, lo, hi);
-  for (int64_t i = 0; i < K1; ++i) v[i] = (i >= lo && i < hi) ? static_cast<acc_t>(row[win.x0 + i]) : acc_t(0);
-}
-
 at::Tensor corr1d_lookup_cpu(at::TensorList pyramid, const at::Tensor& coords_in, int64_t radius) {
   check_lookup_args(pyramid, coords_in, radius);
   const int64_t B = coords_in.size(0), CC = coords_in.size(1), H = coords_in.size(2), W1 = coords_in.size(3);
@@ -72,25 +59,16 @@ at::Tensor corr1d_lookup_cpu(at::TensorList pyramid, const at::Tensor& coords_in
     for (auto& t : levels) lp.push_back(t.const_data_ptr<scalar_t>());
     const scalar_t* cp = coords.const_data_ptr<scalar_t>();
     scalar_t* op = out.mutable_data_ptr<scalar_t>();
-    const int64_t grain = std::max<int64_t>(1, 8192 / (L * K1));
+    // ~32k output elements per chunk (ATen's GRAIN_SIZE): small lookups stay on one thread.
+    const int64_t grain = std::max<int64_t>(1, 32768 / (L * K));
     at::parallel_for(0, N, grain, [&](int64_t begin, int64_t end) {
       std::vector<acc_t> v(K1);
+      std::vector<const scalar_t*> rows(L);
       for (int64_t n = begin; n < end; ++n) {
         const int64_t b = n / HW1, p = n - b * HW1;
-        const acc_t x = static_cast<acc_t>(cp[b * CC * HW1 + p]);
-        scalar_t* out_n = op + b * L * K * HW1 + p;
-        for (int64_t l = 0; l < L; ++l) {
-          const int64_t w = ws[l];
-          const acc_t inv = acc_t(1) / static_cast<acc_t>(int64_t(1) << l);
-          const auto win = corr1d::make_window<acc_t>(x * inv, w, radius);
-          scalar_t* o = out_n + l * K * HW1;
-          if (!win.active) {
-            for (int64_t a = 0; a < K; ++a) o[a * HW1] = scalar_t(0);
-            continue;
-          }
-          read_lattice(lp[l] + n * w, w, win, K1, v.data());
-          corr1d::combine_window(v.data(), win, K, o, HW1);
-        }
+        for (int64_t l = 0; l < L; ++l) rows[l] = lp[l] + n * ws[l];
+        corr1d::lookup_query(rows.data(), ws.data(), L, static_cast<acc_t>(cp[b * CC * HW1 + p]), radius,
+                             op + b * L * K * HW1 + p, HW1, v.data());
       }
     });
   });
@@ -134,7 +112,7 @@ std::tuple<std::vector<at::Tensor>, at::Tensor> corr1d_lookup_backward_cpu(const
     scalar_t* gcp = gcoords.mutable_data_ptr<scalar_t>();
     int64_t row_elems = 0;
     for (int64_t w : ws) row_elems += w;
-    const int64_t grain = std::max<int64_t>(1, 8192 / (L * K1 + (need_pyramid ? row_elems : 0)));
+    const int64_t grain = std::max<int64_t>(1, 32768 / (L * K + (need_pyramid ? row_elems : 0)));
     at::parallel_for(0, N, grain, [&](int64_t begin, int64_t end) {
       std::vector<acc_t> g(K1), v(K1);
       for (int64_t n = begin; n < end; ++n) {
@@ -156,7 +134,7 @@ std::tuple<std::vector<at::Tensor>, at::Tensor> corr1d_lookup_backward_cpu(const
             for (int64_t i = lo; i < hi; ++i) grow[win.x0 + i] = static_cast<scalar_t>(g[i]);
           }
           if (need_coords) {
-            read_lattice(lp[l] + n * w, w, win, K1, v.data());
+            corr1d::read_lattice(lp[l] + n * w, w, win, K1, v.data());
             gx_total += corr1d::window_coords_grad(G, HW1, v.data(), K) * inv;
           }
         }

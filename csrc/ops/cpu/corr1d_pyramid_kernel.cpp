@@ -49,25 +49,16 @@ std::vector<at::Tensor> corr1d_pyramid_cpu(const at::Tensor& fmap1_in, const at:
   const at::ThreadLocalState tls;
   at::Tensor level0 = out[0].view({B * H, W1, W2});
   AT_DISPATCH_FLOATING_TYPES(fmap1.scalar_type(), "corr1d_pyramid_cpu", [&] {
-    using acc_t = at::opmath_type<scalar_t>;
     std::vector<scalar_t*> ptrs;
     for (auto& t : out) ptrs.push_back(t.mutable_data_ptr<scalar_t>());
     at::parallel_for(0, B * H, 1, [&](int64_t rb, int64_t re) {
       at::ThreadLocalStateGuard guard(tls);
+      std::vector<scalar_t*> rows(num_levels);
       for (int64_t bh = rb; bh < re; ++bh) {
-        const int64_t b = bh / H, h = bh - b * H;
         at::Tensor dst = level0.select(0, bh);
-        at::Tensor a = fmap1.select(0, b).select(1, h).t();  // (W1, C), a view
-        at::addmm_out(dst, dst, a, fmap2.select(0, b).select(1, h), /*beta=*/0, /*alpha=*/scale);
-        for (int64_t n = bh * W1; n < (bh + 1) * W1; ++n) {
-          for (int64_t l = 1; l < num_levels; ++l) {
-            const scalar_t* src = ptrs[l - 1] + n * ws[l - 1];
-            scalar_t* d = ptrs[l] + n * ws[l];
-            for (int64_t j = 0; j < ws[l]; ++j)
-              d[j] = static_cast<scalar_t>((static_cast<acc_t>(src[2 * j]) + static_cast<acc_t>(src[2 * j + 1])) *
-                                           acc_t(0.5));
-          }
-        }
+        corr1d::row_correlation(fmap1, fmap2, bh / H, bh % H, scale, dst);
+        for (int64_t l = 0; l < num_levels; ++l) rows[l] = ptrs[l] + bh * W1 * ws[l];
+        corr1d::pool_query_rows<scalar_t>(rows, ws, W1);
       }
     });
   });
@@ -170,10 +161,12 @@ std::tuple<at::Tensor, at::Tensor> corr1d_pyramid_backward_cpu(const c10::List<s
   return {grad1, grad2};
 }
 
-std::tuple<at::Tensor, at::Tensor> corr1d_block_backward_cpu(at::TensorList grads, at::TensorList coords_list,
-                                                             const at::Tensor& fmap1_in, const at::Tensor& fmap2_in,
-                                                             int64_t num_levels, int64_t radius, double scale,
-                                                             bool need1, bool need2) {
+}  // namespace
+
+std::tuple<at::Tensor, at::Tensor> corr1d::block_backward(at::TensorList grads, at::TensorList coords_list,
+                                                          const at::Tensor& fmap1_in, const at::Tensor& fmap2_in,
+                                                          int64_t num_levels, int64_t radius, double scale, bool need1,
+                                                          bool need2) {
   corr1d::check_fmaps(fmap1_in, fmap2_in, num_levels);
   corr1d::check_radius(radius);
   const int64_t B = fmap1_in.size(0), C = fmap1_in.size(1), H = fmap1_in.size(2), W1 = fmap1_in.size(3);
@@ -240,6 +233,15 @@ std::tuple<at::Tensor, at::Tensor> corr1d_block_backward_cpu(at::TensorList grad
     row_tile_backward<scalar_t>(fmap1, fmap2, grad1, grad2, B, H, W1, W2, scale, need1, need2, fill);
   });
   return {grad1, grad2};
+}
+
+namespace {
+
+std::tuple<at::Tensor, at::Tensor> corr1d_block_backward_cpu(at::TensorList grads, at::TensorList coords,
+                                                             const at::Tensor& fmap1, const at::Tensor& fmap2,
+                                                             int64_t num_levels, int64_t radius, double scale,
+                                                             bool need1, bool need2) {
+  return corr1d::block_backward(grads, coords, fmap1, fmap2, num_levels, radius, scale, need1, need2);
 }
 
 }  // namespace
