@@ -8,6 +8,8 @@ RAFT-Stereo's formulation before it is timed.
 from __future__ import annotations
 
 import argparse
+import json
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -188,6 +190,34 @@ def bench_config(name, min_time, with_raft_alt):
     return res
 
 
+def memory_case(name, kind, lookups=3):
+    """Runs in a subprocess: peak RSS growth of one block build + `lookups` lookups (no grad).
+
+    Each lookup output (B, L*K, H, W) is dropped before the next call, so the figure is the
+    block's own working memory plus one output.
+    """
+    b, c, h, w, _ = CONFIGS[name]
+    f1, f2, coords = make_inputs(b, c, h, w)
+    before = common.max_rss_bytes()
+    with torch.no_grad():
+        block = {"raft": RaftStereoCorrBlock1D, "ours": lambda a, b: CorrBlock1D(a, b, LEVELS, RADIUS),
+                 "alt": lambda a, b: AlternateCorrBlock1D(a, b, LEVELS, RADIUS)}[kind](f1, f2)
+        for _ in range(lookups):
+            out = block(coords)
+            del out
+    print(json.dumps({"peak_rss_growth_bytes": common.max_rss_bytes() - before, "lookups": lookups,
+                      "one_output_bytes": b * LEVELS * (2 * RADIUS + 1) * h * w * 4,
+                      "threads": torch.get_num_threads()}))
+
+
+def measure_memory(name, kind):
+    out = subprocess.run([sys.executable, __file__, "--memory-case", name, kind], capture_output=True, text=True,
+                         timeout=600)
+    if out.returncode != 0:
+        return {"error": out.stderr[-500:]}
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
 def ratio(res, base, ours):
     if base in res and ours in res:
         return res[base]["median_s"] / res[ours]["median_s"]
@@ -229,9 +259,29 @@ def main():
     parser.add_argument("--configs", default="train,kitti,middlebury", help="comma-separated: " + ",".join(CONFIGS))
     parser.add_argument("--min-run-time", type=float, default=0.5, help="seconds per blocked_autorange")
     parser.add_argument("--no-raft-alt", action="store_true", help="skip RAFT-Stereo's (slow) alt baseline")
+    parser.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's)")
+    parser.add_argument("--memory", action="store_true",
+                        help="only peak-RSS figures (fresh subprocess per block kind) of the given configs")
+    parser.add_argument("--memory-case", nargs=2, metavar=("CONFIG", "KIND"), help=argparse.SUPPRESS)
     parser.add_argument("--out", default=None,
                         help="JSON path (default benchmarks/results/corr_lookup_1d[_quick].json)")
     args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    if args.memory_case:
+        memory_case(*args.memory_case)
+        return
+    if args.memory:
+        results = {"meta": common.metadata(), "memory": {}}
+        for name in args.configs.split(","):
+            results["memory"][name] = {kind: measure_memory(name, kind) for kind in ("raft", "ours", "alt")}
+            for kind, r in results["memory"][name].items():
+                mib = r.get("peak_rss_growth_bytes", 0) / 2**20
+                print(f"{name} {kind:5s} peak RSS growth {mib:9.1f} MiB {r.get('error', '')}")
+        out = Path(args.out) if args.out else common.ROOT / "benchmarks" / "results" / "corr_lookup_1d_memory.json"
+        common.write_json_atomic(out, results)
+        print(f"-> {out}")
+        return
     global ITERS
     if args.quick:
         ITERS = 3  # smoke run: a short training step
