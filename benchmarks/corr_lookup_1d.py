@@ -96,6 +96,25 @@ class RaftStereoAlternateCorrBlock1D:
         return torch.cat(out, dim=-1).permute(0, 3, 1, 2).float()
 
 
+CLOCK = "wall"  # or "cpu": process CPU time (all threads), for a machine shared with other jobs
+
+
+def measure(fn, min_time):
+    """common.measure (wall clock, Timer.blocked_autorange), or with CLOCK = "cpu" the median and
+    IQR of the process CPU time per call (>= 3 calls and >= min_time of CPU, after a warm-up): on
+    a machine whose cores other jobs share, time spent waiting for a core is not counted."""
+    if CLOCK == "wall":
+        return common.measure(fn, min_time)
+    fn()
+    times = []
+    while len(times) < 3 or sum(times) < min_time:
+        t0 = time.process_time()
+        fn()
+        times.append(time.process_time() - t0)
+    q = torch.tensor(times, dtype=torch.float64).quantile(torch.tensor([0.25, 0.5, 0.75], dtype=torch.float64))
+    return {"median_s": q[1].item(), "iqr_s": (q[2] - q[0]).item(), "runs": len(times), "clock": "process_cpu"}
+
+
 def make_inputs(b, c, h, w, requires_grad=False, seed=0):
     """Seeded features; coords = pixel grid with x shifted by a disparity in [0, 40) px (1/4 res)."""
     g = torch.Generator().manual_seed(seed)
@@ -134,22 +153,22 @@ def bench_config(name, min_time, with_raft_alt):
         for x, y in zip(theirs.corr_pyramid, ours.corr_pyramid):
             _check(x, y, "pyramid")
         _check(theirs(coords), ours(coords), "lookup")
-        res["build_raft"] = common.measure(lambda: RaftStereoCorrBlock1D(f1, f2), min_time)
-        res["build_ours"] = common.measure(lambda: CorrBlock1D(f1, f2, LEVELS, RADIUS), min_time)
-        res["lookup_fwd_raft"] = common.measure(lambda: theirs(coords), min_time)
-        res["lookup_fwd_ours"] = common.measure(lambda: ours(coords), min_time)
+        res["build_raft"] = measure(lambda: RaftStereoCorrBlock1D(f1, f2), min_time)
+        res["build_ours"] = measure(lambda: CorrBlock1D(f1, f2, LEVELS, RADIUS), min_time)
+        res["lookup_fwd_raft"] = measure(lambda: theirs(coords), min_time)
+        res["lookup_fwd_ours"] = measure(lambda: ours(coords), min_time)
         alt = AlternateCorrBlock1D(f1, f2, LEVELS, RADIUS)
         _check(alt(coords), ours(coords), "alt lookup")
-        res["alt_fwd_ours"] = common.measure(lambda: alt(coords), min_time)
+        res["alt_fwd_ours"] = measure(lambda: alt(coords), min_time)
         if with_raft_alt:
             raft_alt = RaftStereoAlternateCorrBlock1D(f1, f2)
             _check(raft_alt(coords), ours(coords), "RAFT-Stereo alt lookup")
-            res["alt_fwd_raft"] = common.measure(lambda: raft_alt(coords), min_time)
+            res["alt_fwd_raft"] = measure(lambda: raft_alt(coords), min_time)
             del raft_alt
         threads = torch.get_num_threads()
         if threads >= 2:
             torch.set_num_threads(1)
-            res["lookup_fwd_ours_1thread"] = common.measure(lambda: ours(coords), min_time)
+            res["lookup_fwd_ours_1thread"] = measure(lambda: ours(coords), min_time)
             torch.set_num_threads(threads)
     # lookup + backward to the pyramid levels (the volume gradient)
     levels_theirs = [p.detach().requires_grad_() for p in theirs.corr_pyramid[:LEVELS]]
@@ -169,9 +188,9 @@ def bench_config(name, min_time, with_raft_alt):
     for x, y in zip(g_theirs, g_ours):
         _check(x.reshape(y.shape), y, "lookup backward")
     del g_theirs, g_ours
-    res["lookup_fwdbwd_raft"] = common.measure(
+    res["lookup_fwdbwd_raft"] = measure(
         lambda: torch.autograd.grad(theirs_lookup(lv, coords), levels_theirs, grad), min_time)
-    res["lookup_fwdbwd_ours"] = common.measure(
+    res["lookup_fwdbwd_ours"] = measure(
         lambda: torch.autograd.grad(corr1d_lookup(levels_ours, coords, RADIUS), levels_ours, grad), min_time)
     del lv, levels_theirs, levels_ours
     if step:
@@ -186,7 +205,7 @@ def bench_config(name, min_time, with_raft_alt):
             for x, y in zip(training_step(kind, g1, g2, coords_list), ref):
                 _check(x, y, f"training step {kind}")
         for kind in ["raft"] + kinds:
-            res[f"train_step_{kind}"] = common.measure(lambda: training_step(kind, g1, g2, coords_list), min_time)
+            res[f"train_step_{kind}"] = measure(lambda: training_step(kind, g1, g2, coords_list), min_time)
     return res
 
 
@@ -260,6 +279,8 @@ def main():
     parser.add_argument("--min-run-time", type=float, default=0.5, help="seconds per blocked_autorange")
     parser.add_argument("--no-raft-alt", action="store_true", help="skip RAFT-Stereo's (slow) alt baseline")
     parser.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's)")
+    parser.add_argument("--clock", choices=("wall", "cpu"), default="wall",
+                        help="wall: Timer.blocked_autorange; cpu: process CPU time per call (for a shared machine)")
     parser.add_argument("--memory", action="store_true",
                         help="only peak-RSS figures (fresh subprocess per block kind) of the given configs")
     parser.add_argument("--memory-case", nargs=2, metavar=("CONFIG", "KIND"), help=argparse.SUPPRESS)
@@ -282,13 +303,15 @@ def main():
         common.write_json_atomic(out, results)
         print(f"-> {out}")
         return
-    global ITERS
+    global ITERS, CLOCK
+    CLOCK = args.clock
     if args.quick:
         ITERS = 3  # smoke run: a short training step
     names = ["quick"] if args.quick else args.configs.split(",")
     min_time = 0.05 if args.quick else args.min_run_time
     results = {"meta": common.metadata(), "configs": {}}
     results["meta"]["command"] = " ".join([Path(sys.executable).name] + sys.argv)
+    results["meta"]["clock"] = CLOCK
     t0 = time.time()
     for name in names:
         # RAFT-Stereo's alt baseline only where it runs in reasonable time (not at full Middlebury)
