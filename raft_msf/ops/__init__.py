@@ -5,6 +5,7 @@ Every op runs the C++ CPU kernels for CPU tensors and the pure-torch reference
 """
 
 from ._dispatch import reference_mode, set_reference_mode, use_reference
+from ._isa import cpu_capability, cpu_capability_scope, set_cpu_capability, supported_cpu_capabilities
 from .correlation import AlternateCorrBlock, CorrBlock, corr_lookup, corr_lookup_alt, corr_pyramid
 from .warping import bilinear_sample, forward_splat, project_scene_flow, warp_by_scene_flow
 
@@ -15,10 +16,14 @@ __all__ = [
     "corr_lookup",
     "corr_lookup_alt",
     "corr_pyramid",
+    "cpu_capability",
+    "cpu_capability_scope",
     "forward_splat",
     "project_scene_flow",
     "reference_mode",
+    "set_cpu_capability",
     "set_reference_mode",
+    "supported_cpu_capabilities",
     "use_reference",
     "warp_by_scene_flow",
 ]

@@ -3,20 +3,100 @@
 // Parallel over the B*H1*W1 query pixels: each query owns its pyramid row, its output
 // column and its coords gradient, so there are no atomics and the results do not depend on
 // the thread count. Each level reads the (K+1)^2 lattice once (corr_kernel_common.h).
+// float32 runs the vectorised tiles of isa/corr_lookup_isa.h in the copy of the active ISA
+// (isa/cpu_capability.h); float64 runs the scalar templates below.
 #include <ATen/ATen.h>
 #include <ATen/Dispatch.h>
 #include <ATen/OpMathType.h>
 #include <ATen/Parallel.h>
 #include <torch/library.h>
 
+#include <algorithm>
 #include <cstring>
 #include <vector>
 
 #include "checks.h"
 #include "corr_kernel_common.h"
+#include "isa/corr_lookup_isa.h"
+#include "isa/cpu_capability.h"
 
 namespace raft_msf {
+
+namespace isa {
+
+int64_t lookup_tile_size(int64_t radius) {
+  // One level's staged outputs of a tile: K^2 * tile floats, kept within ~32 KiB (L1); up to
+  // 64 pixels, so each channel's run is 4 whole cache lines of the output.
+  constexpr int64_t kStageFloats = 8192;
+  const int64_t K = 2 * radius + 1;
+  return std::max<int64_t>(1, std::min<int64_t>(kLookupMaxTile, kStageFloats / (K * K)));
+}
+
+int64_t lookup_num_tiles(const LookupProblem& p) { return p.batch * ((p.hw1 + p.tile - 1) / p.tile); }
+
+int64_t lookup_scratch_floats(const LookupProblem& p) {
+  const int64_t K = 2 * p.radius + 1;
+  return K * K * p.tile + K * (K + 2);
+}
+
+}  // namespace isa
+
 namespace {
+
+// Runs fn(begin, end, scratch) over the problem's tiles in parallel, each chunk with its own scratch.
+template <typename Fn>
+void for_each_tile_chunk(const isa::LookupProblem& p, int64_t tiles_per_grain, const Fn& fn) {
+  const int64_t scratch = isa::lookup_scratch_floats(p);
+  at::parallel_for(0, isa::lookup_num_tiles(p), tiles_per_grain, [&](int64_t begin, int64_t end) {
+    std::vector<float> buf(static_cast<size_t>(scratch));
+    fn(begin, end, buf.data());
+  });
+}
+
+void lookup_forward_f32(const isa::LookupProblem& p) {
+  const auto run = [&](int64_t begin, int64_t end, float* scratch) {
+    switch (isa::active_capability()) {
+#if defined(RAFT_MSF_X86_ISA_KERNELS)
+      case isa::Capability::avx512:
+        return isa::avx512::lookup_forward(p, begin, end, scratch);
+      case isa::Capability::avx2:
+        return isa::avx2::lookup_forward(p, begin, end, scratch);
+#endif
+      default:
+        return isa::baseline::lookup_forward(p, begin, end, scratch);
+    }
+  };
+  for_each_tile_chunk(p, 1, run);
+}
+
+void lookup_backward_f32(const isa::LookupProblem& p) {
+  const auto run = [&](int64_t begin, int64_t end, float* scratch) {
+    switch (isa::active_capability()) {
+#if defined(RAFT_MSF_X86_ISA_KERNELS)
+      case isa::Capability::avx512:
+        return isa::avx512::lookup_backward(p, begin, end, scratch);
+      case isa::Capability::avx2:
+        return isa::avx2::lookup_backward(p, begin, end, scratch);
+#endif
+      default:
+        return isa::baseline::lookup_backward(p, begin, end, scratch);
+    }
+  };
+  for_each_tile_chunk(p, 1, run);
+}
+
+// The float32 problem of a lookup: contiguous levels (and level gradients) in `levels`.
+isa::LookupProblem make_problem(const std::vector<isa::LookupLevel>& levels, const at::Tensor& coords, int64_t radius) {
+  isa::LookupProblem p{};
+  p.levels = levels.data();
+  p.num_levels = static_cast<int64_t>(levels.size());
+  p.coords = coords.const_data_ptr<float>();
+  p.batch = coords.size(0);
+  p.hw1 = coords.size(2) * coords.size(3);
+  p.radius = radius;
+  p.tile = isa::lookup_tile_size(radius);
+  return p;
+}
 
 void check_lookup_args(at::TensorList pyramid, const at::Tensor& coords, int64_t radius) {
   RAFT_MSF_CHECK_DIM(coords, 4, "coords", "(B, 2, H1, W1)");
@@ -122,7 +202,7 @@ at::Tensor corr_lookup_cpu(at::TensorList pyramid, const at::Tensor& coords_in, 
   const int64_t B = coords_in.size(0), H1 = coords_in.size(2), W1 = coords_in.size(3);
   const int64_t L = static_cast<int64_t>(pyramid.size());
   const int64_t K = 2 * radius + 1;
-  at::Tensor out = at::empty({B, L * K * K, H1, W1}, coords_in.options());
+  at::Tensor out = corr::empty_big({B, L * K * K, H1, W1}, coords_in.options());
   if (out.numel() == 0) return out;
   at::Tensor coords = coords_in.contiguous();
   std::vector<at::Tensor> levels;
@@ -131,6 +211,14 @@ at::Tensor corr_lookup_cpu(at::TensorList pyramid, const at::Tensor& coords_in, 
     levels.push_back(t.contiguous());
     hs.push_back(t.size(1));
     ws.push_back(t.size(2));
+  }
+  if (coords.scalar_type() == at::kFloat) {
+    std::vector<isa::LookupLevel> lv;
+    for (auto& t : levels) lv.push_back({t.const_data_ptr<float>(), nullptr, t.size(1), t.size(2)});
+    isa::LookupProblem p = make_problem(lv, coords, radius);
+    p.out = out.mutable_data_ptr<float>();
+    lookup_forward_f32(p);
+    return out;
   }
   AT_DISPATCH_FLOATING_TYPES(coords.scalar_type(), "corr_lookup_cpu", [&] {
     std::vector<const scalar_t*> ptrs;
@@ -224,6 +312,21 @@ std::tuple<std::vector<at::Tensor>, at::Tensor> corr_lookup_backward_cpu(const a
     levels.push_back(need_coords ? t.contiguous() : t);
     hs.push_back(t.size(1));
     ws.push_back(t.size(2));
+  }
+  if (coords.scalar_type() == at::kFloat) {
+    std::vector<isa::LookupLevel> lv;
+    for (size_t l = 0; l < levels.size(); ++l) {
+      const at::Tensor& t = levels[l];
+      lv.push_back({need_coords ? t.const_data_ptr<float>() : nullptr,
+                    need_pyramid ? glevels[l].mutable_data_ptr<float>() : nullptr, hs[l], ws[l]});
+    }
+    isa::LookupProblem p = make_problem(lv, coords, radius);
+    p.grad_out = grad.const_data_ptr<float>();
+    p.grad_coords = need_coords ? gcoords.mutable_data_ptr<float>() : nullptr;
+    p.need_pyramid = need_pyramid;
+    p.need_coords = need_coords;
+    lookup_backward_f32(p);
+    return {glevels, gcoords};
   }
   AT_DISPATCH_FLOATING_TYPES(coords.scalar_type(), "corr_lookup_backward_cpu", [&] {
     std::vector<const scalar_t*> ptrs;
