@@ -8,6 +8,7 @@ import platform
 import resource
 import subprocess
 import tempfile
+import time
 from pathlib import Path
 from typing import Callable, Dict
 
@@ -17,13 +18,57 @@ import torch.utils.benchmark as tbench
 ROOT = Path(__file__).resolve().parents[1]
 
 
+#: The clock of measure(): wall time, or (``use_cpu_time()``) the process's CPU time, which on a
+#: machine shared with other jobs leaves out the time this process waited for a core. CPU time
+#: equals wall time only for one thread, so use_cpu_time() requires torch.get_num_threads() == 1.
+_CLOCK = {"timer": time.perf_counter, "name": "wall"}
+
+
+def use_cpu_time() -> None:
+    """Time with time.process_time (single-threaded runs on a shared machine)."""
+    if torch.get_num_threads() != 1:
+        raise RuntimeError(f"CPU-time measurement needs 1 torch thread, got {torch.get_num_threads()}")
+    _CLOCK.update(timer=time.process_time, name="process_cpu")
+
+
+def clock_name() -> str:
+    return _CLOCK["name"]
+
+
 def measure(fn: Callable[[], object], min_run_time: float = 0.5) -> Dict[str, float]:
     """Median and IQR (seconds) of ``fn`` from Timer.blocked_autorange after one warm-up call."""
     fn()
-    m = tbench.Timer(stmt="fn()", globals={"fn": fn}, num_threads=torch.get_num_threads()).blocked_autorange(
-        min_run_time=min_run_time
-    )
+    m = tbench.Timer(stmt="fn()", globals={"fn": fn}, num_threads=torch.get_num_threads(),
+                     timer=_CLOCK["timer"]).blocked_autorange(min_run_time=min_run_time)
     return {"median_s": m.median, "iqr_s": m.iqr, "runs": len(m.times)}
+
+
+#: /proc/cpuinfo flags that decide which kernel copy and which conv paths a host gets.
+ISA_FLAGS = ("sse4_2", "avx2", "fma", "avx512f", "avx512vl", "avx512bw", "avx512dq", "avx512_bf16", "avx512_fp16",
+             "avx512_vnni", "amx_tile", "amx_bf16")
+
+
+def cpu_info() -> Dict[str, object]:
+    """CPU model, the ISA flags above that it has, and the kernel copy raft_msf selected."""
+    from raft_msf.ops import cpu_capability, supported_cpu_capabilities
+
+    model, flags = platform.processor(), set()
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name") and model == platform.processor():
+                    model = line.split(":", 1)[1].strip()
+                elif line.startswith("flags"):
+                    flags = set(line.split(":", 1)[1].split())
+                    break
+    except OSError:
+        pass
+    return {
+        "cpu_model": model,
+        "isa_flags": [f for f in ISA_FLAGS if f in flags],
+        "kernel_isa": cpu_capability(),
+        "kernel_isas_supported": list(supported_cpu_capabilities()),
+    }
 
 
 def metadata() -> Dict[str, object]:
@@ -41,6 +86,8 @@ def metadata() -> Dict[str, object]:
         "load_average": os.getloadavg(),
         "python": platform.python_version(),
         "machine": platform.machine(),
+        "clock": clock_name(),
+        **cpu_info(),
     }
 
 

@@ -20,7 +20,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import common  # noqa: E402
 
 import raft_msf  # noqa: E402,F401
-from raft_msf.ops import CorrBlock, corr_lookup, corr_lookup_alt, corr_pyramid  # noqa: E402
+from raft_msf.ops._isa import CAPABILITIES  # noqa: E402
+from raft_msf.ops import (  # noqa: E402
+    CorrBlock,
+    corr_lookup,
+    corr_lookup_alt,
+    corr_pyramid,
+    cpu_capability_scope,
+    supported_cpu_capabilities,
+)
 
 CONFIGS = {
     # name: (B, C, H, W at 1/8 resolution, all-pairs feasible, training-step figure)
@@ -31,6 +39,8 @@ CONFIGS = {
     "1080p": (1, 256, 136, 240, False, False),  # volume 3.97 GiB: on-the-fly only
 }
 LEVELS, RADIUS, ITERS = 4, 4, 10
+#: Total per-pixel drift (std, level-0 pixels) of the lookup centres over a training step's ITERS lookups.
+DRIFT_PX = 3.0
 
 
 # ---- RAFT core/corr.py, written out -------------------------------------------------------
@@ -70,22 +80,30 @@ def make_inputs(b, c, h, w, requires_grad=False, seed=0):
     return f1, f2, coords
 
 
+def moving_coords(coords, seed=1):
+    """ITERS lookup centres that drift like a GRU's estimates: each pixel moves linearly from
+    coords by a N(0, DRIFT_PX^2) offset over the iterations (a row's windows spread apart)."""
+    g = torch.Generator().manual_seed(seed)
+    drift = DRIFT_PX * torch.randn(coords.shape, generator=g)
+    return [coords + drift * (k / (ITERS - 1)) for k in range(ITERS)]
+
+
 def _check(a, b, what):
     torch.testing.assert_close(a, b, rtol=1e-3, atol=1e-3, msg=f"{what}: outputs disagree")
 
 
-def training_step(kind, f1, f2, coords):
-    """Build + ITERS lookups + backward to the features (what one RAFT training step does)."""
+def training_step(kind, f1, f2, coords_seq):
+    """Build + ITERS lookups at moving centres + backward to the features (one RAFT training step)."""
     f1.grad = f2.grad = None
     if kind == "raft":
         pyr = raft_pyramid(f1, f2)
-        outs = [raft_lookup(pyr, coords) for _ in range(ITERS)]
+        outs = [raft_lookup(pyr, c) for c in coords_seq]
     elif kind == "alt":
-        outs = [corr_lookup_alt(f1, f2, coords, LEVELS, RADIUS) for _ in range(ITERS)]
+        outs = [corr_lookup_alt(f1, f2, c, LEVELS, RADIUS) for c in coords_seq]
     else:
         mode = {"dense": False, "fused": True, "per_lookup": "per_lookup"}[kind]
         block = CorrBlock(f1, f2, LEVELS, RADIUS, fused_backward=mode)
-        outs = [block(coords) for _ in range(ITERS)]
+        outs = [block(c) for c in coords_seq]
     torch.stack([o.mean() for o in outs]).sum().backward()
     return f1.grad, f2.grad
 
@@ -107,6 +125,10 @@ def bench_config(name, min_time):
             _check(raft_lookup(rp4, coords), corr_lookup(op, coords, RADIUS), "lookup")
             res["lookup_fwd_raft"] = common.measure(lambda: raft_lookup(rp4, coords), min_time)
             res["lookup_fwd_ours"] = common.measure(lambda: corr_lookup(op, coords, RADIUS), min_time)
+            for isa in supported_cpu_capabilities():  # every kernel copy, checked first
+                with cpu_capability_scope(isa):
+                    _check(raft_lookup(rp4, coords), corr_lookup(op, coords, RADIUS), f"lookup ({isa})")
+                    res[f"lookup_fwd_ours_{isa}"] = common.measure(lambda: corr_lookup(op, coords, RADIUS), min_time)
             _check(corr_lookup_alt(f1, f2, coords, LEVELS, RADIUS), corr_lookup(op, coords, RADIUS), "alt")
         res["alt_fwd_ours"] = common.measure(lambda: corr_lookup_alt(f1, f2, coords, LEVELS, RADIUS), min_time)
     if allpairs:
@@ -117,6 +139,10 @@ def bench_config(name, min_time):
             lambda: torch.autograd.grad(raft_lookup(levels_g4, coords), levels_g4, grad), min_time)
         res["lookup_fwdbwd_ours"] = common.measure(
             lambda: torch.autograd.grad(corr_lookup(levels_g, coords, RADIUS), levels_g, grad), min_time)
+        for isa in supported_cpu_capabilities():
+            with cpu_capability_scope(isa):
+                res[f"lookup_fwdbwd_ours_{isa}"] = common.measure(
+                    lambda: torch.autograd.grad(corr_lookup(levels_g, coords, RADIUS), levels_g, grad), min_time)
         # 1 vs 2 threads (lookup forward and forward+backward)
         threads = torch.get_num_threads()
         if threads >= 2:
@@ -132,12 +158,13 @@ def bench_config(name, min_time):
     res["alt_fwdbwd_ours"] = common.measure(
         lambda: torch.autograd.grad(corr_lookup_alt(g1, g2, coords, LEVELS, RADIUS), (g1, g2), grad), min_time)
     if step:
-        ref = [t.clone() for t in training_step("raft", g1, g2, coords)]
+        seq = moving_coords(coords)
+        ref = [t.clone() for t in training_step("raft", g1, g2, seq)]
         for kind in ("dense", "fused", "per_lookup", "alt"):
-            for x, y in zip(training_step(kind, g1, g2, coords), ref):
+            for x, y in zip(training_step(kind, g1, g2, seq), ref):
                 _check(x, y, f"training step {kind}")
         for kind in ("raft", "dense", "fused", "per_lookup", "alt"):
-            res[f"train_step_{kind}"] = common.measure(lambda: training_step(kind, g1, g2, coords), min_time)
+            res[f"train_step_{kind}"] = common.measure(lambda: training_step(kind, g1, g2, seq), min_time)
     return res
 
 
@@ -183,7 +210,9 @@ def print_table(results):
     rows = [
         ("pyramid build", "pyramid_raft", "pyramid_ours"),
         ("lookup fwd", "lookup_fwd_raft", "lookup_fwd_ours"),
+        *((f"lookup fwd, {isa} kernel", "lookup_fwd_raft", f"lookup_fwd_ours_{isa}") for isa in CAPABILITIES),
         ("lookup fwd+bwd", "lookup_fwdbwd_raft", "lookup_fwdbwd_ours"),
+        *((f"lookup fwd+bwd, {isa} kernel", "lookup_fwdbwd_raft", f"lookup_fwdbwd_ours_{isa}") for isa in CAPABILITIES),
         ("train step: CorrBlock (dense bwd)", "train_step_raft", "train_step_dense"),
         ("train step: CorrBlock fused bwd (default)", "train_step_raft", "train_step_fused"),
         ("train step: CorrBlock per-lookup fused bwd", "train_step_raft", "train_step_per_lookup"),
@@ -213,11 +242,15 @@ def main():
     parser.add_argument("--configs", default="kitti,train,sintel,1080p", help="comma-separated: " + ",".join(CONFIGS))
     parser.add_argument("--min-run-time", type=float, default=0.3, help="seconds per blocked_autorange")
     parser.add_argument("--out", default=None, help="JSON path (default benchmarks/results/corr_lookup[_quick].json)")
+    parser.add_argument("--cpu-time", action="store_true",
+                        help="time with process CPU time (needs OMP_NUM_THREADS=1; for a shared machine)")
     parser.add_argument("--memory-case", nargs=2, metavar=("CONFIG", "KIND"), help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.memory_case:
         memory_case(*args.memory_case)
         return
+    if args.cpu_time:
+        common.use_cpu_time()
     names = ["quick"] if args.quick else args.configs.split(",")
     min_time = 0.05 if args.quick else args.min_run_time
     results = {"meta": common.metadata(), "configs": {}}
@@ -233,7 +266,9 @@ def main():
         "corr_lookup_quick.json" if args.quick else "corr_lookup.json")
     common.write_json_atomic(out, results)
     print_table(results)
-    print(f"\nthreads {results['meta']['num_threads']}, load average {results['meta']['load_average']}, "
+    meta = results["meta"]
+    print(f"\nCPU {meta['cpu_model']} ({', '.join(meta['isa_flags'])}); default kernel {meta['kernel_isa']}")
+    print(f"clock {meta['clock']}, threads {results['meta']['num_threads']}, load average {results['meta']['load_average']}, "
           f"wall {results['meta']['wall_s']:.0f} s -> {out}")
 
 

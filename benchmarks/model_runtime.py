@@ -7,7 +7,8 @@ Method:
     i.e. the working memory of one inference call.
   * The model (default: the release-size config, seed 0) runs in eval mode under
     torch.inference_mode with batch 1 and ``--iters`` updates (10 = the paper's setting).
-    One warm-up call, then ``--runs`` timed calls (time.perf_counter around the whole call):
+    One warm-up call, then ``--runs`` timed calls (time.perf_counter around the whole call, or
+    with ``--cpu-time --threads 1`` time.process_time, for a machine shared with other jobs):
     the median is reported with min/max.
   * The split comes from one extra call under torch.profiler: the model wraps its stages in
     record_function labels (raft_msf.encoders, raft_msf.corr_pyramid, raft_msf.corr_lookup,
@@ -15,13 +16,20 @@ Method:
     (children included) is reported in ms and as a share of the profiled call, plus
     ``correlation_ms`` = pyramid + lookups. Profiling adds some overhead, so use the shares,
     and the un-profiled median for the total.
-  * The "kernel" path is the default dispatch (C++ kernels for CPU tensors, where they are
-    registered); "reference" forces raft_msf.ops.reference_mode(). ``registered_ops`` lists the
-    torch.ops.raft_msf operators found, so a run before the kernels land says so.
+  * Paths: "kernel" is the default float32 dispatch (C++ kernels for CPU tensors, the fused
+    GRU); "bf16" the same with ``mixed_precision=True`` (bf16 channels-last encoders and update
+    block on CPUs with AMX-BF16 / AVX512-BF16, raft_msf.model.bf16); "release" the release's
+    formulation (benchmarks/release.py: RAFT's grid_sample CorrBlock, pure-torch warps, RAFT's
+    GRU, float32, contiguous); "reference" forces raft_msf.ops.reference_mode() only.
+    ``registered_ops`` lists the torch.ops.raft_msf operators found.
+  * Before timing, the kernel and bf16 cases run one release-formulation call in the same
+    process and record the final full-resolution flow's mean end-point difference to it
+    (``check_vs_release``); the kernel path must agree to float tolerance or the case fails.
 
 Usage:
-  python benchmarks/model_runtime.py            # 256x832 and 376x1248, 3 runs each
-  python benchmarks/model_runtime.py --quick    # 64x192, 1 run, 2 iterations (smoke)
+  python benchmarks/model_runtime.py            # 256x832 and 376x1248, 3 runs each, kernel/bf16/release
+  python benchmarks/model_runtime.py --quick    # 128x256, 1 run, 2 iterations (smoke; RAFT's grid_sample
+                                                # lookup needs every pyramid level >= 2 pixels)
 Writes benchmarks/results/model_runtime.json (or --out) atomically.
 """
 
@@ -44,6 +52,10 @@ from typing import Dict, List
 LABELS = ("raft_msf.encoders", "raft_msf.corr_pyramid", "raft_msf.corr_lookup", "raft_msf.geometry",
           "raft_msf.update", "raft_msf.upsample")
 ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+#: The kernel path's final flow must match the release formulation's to this mean end-point
+#: difference, relative to the mean flow magnitude (float32 reassociation over 10 updates).
+KERNEL_CHECK_RTOL = 1e-3
 
 
 def _rss_mib() -> float:
@@ -56,32 +68,51 @@ def _case(args: Dict, queue) -> None:
     import torch
 
     import raft_msf
-    from raft_msf.model import RAFTMSF, load_config
+    from raft_msf.model import RAFTMSF, RAFTMSFConfig, load_config
+    from release import release_formulation
 
     if args["threads"]:
         torch.set_num_threads(args["threads"])
     torch.manual_seed(0)
-    model = RAFTMSF.from_config(load_config(args["config"])).eval()
+    cfg = load_config(args["config"])
+    if args["path"] == "bf16":
+        cfg = RAFTMSFConfig.from_dict({**cfg.to_dict(), "mixed_precision": True})
+    model = RAFTMSF.from_config(cfg).eval()
     h, w = args["size"]
     g = torch.Generator().manual_seed(0)
     img1 = torch.rand(1, 3, h, w, generator=g)
     img2 = torch.rand(1, 3, h, w, generator=g)
     f = 721.5 * w / 1242.0
     K = torch.tensor([[[f, 0.0, (w - 1) / 2], [0.0, f, (h - 1) / 2], [0.0, 0.0, 1.0]]])
-    mode = raft_msf.ops.reference_mode(args["path"] == "reference")
+    if args["path"] == "release":
+        mode = release_formulation()
+    else:
+        mode = raft_msf.ops.reference_mode(args["path"] == "reference")
 
     def call():
         with torch.inference_mode():
             return model(img1, img2, K, iters=args["iters"])
 
+    check = None
+    if args["path"] in ("kernel", "bf16"):
+        with release_formulation():
+            want = call().flow[-1]
+        got = call().flow[-1]
+        epe = float((got - want).norm(dim=1).mean())
+        magnitude = float(want.norm(dim=1).mean())
+        check = {"flow_epe_vs_release_px": round(epe, 5), "flow_mean_magnitude_px": round(magnitude, 3)}
+        if args["path"] == "kernel" and not epe <= KERNEL_CHECK_RTOL * magnitude:
+            raise AssertionError(f"kernel path disagrees with the release formulation: {check}")
+
     with mode:
         rss_before = _rss_mib()
         call()  # warm-up
         times = []
+        clock = time.process_time if args["cpu_time"] else time.perf_counter
         for _ in range(args["runs"]):
-            t0 = time.perf_counter()
+            t0 = clock()
             call()
-            times.append(time.perf_counter() - t0)
+            times.append(clock() - t0)
         peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # KiB on Linux
         with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) as prof:
             t0 = time.perf_counter()
@@ -107,16 +138,28 @@ def _case(args: Dict, queue) -> None:
         "split_profiled": split_ms,
         "split_share": {k: round(v / (profiled * 1000.0), 3) for k, v in split_ms.items()},
         "threads": torch.get_num_threads(),
+        "clock": "process_cpu" if args["cpu_time"] else "wall",
+        "check_vs_release": check,
     })
+
+
+def _case_or_error(args: Dict, queue) -> None:
+    try:
+        _case(args, queue)
+    except BaseException as exc:  # reported by the parent, which would otherwise wait forever
+        queue.put({"error": f"{type(exc).__name__}: {exc}"})
+        raise
 
 
 def _run_case(args: Dict) -> Dict:
     ctx = mp.get_context("spawn")
     queue = ctx.Queue()
-    proc = ctx.Process(target=_case, args=(args, queue))
+    proc = ctx.Process(target=_case_or_error, args=(args, queue))
     proc.start()
     result = queue.get()
     proc.join()
+    if "error" in result:
+        raise RuntimeError(f"case {args['size']} {args['path']} failed: {result['error']}")
     return result
 
 
@@ -139,40 +182,55 @@ def _metadata() -> Dict:
                 break
     except OSError:
         pass
+    import common
+
     return {
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "git_commit": commit, "git_dirty": dirty, "torch": torch.__version__, "python": platform.python_version(),
         "cpu": cpu, "cpu_count": os.cpu_count(), "torch_threads": torch.get_num_threads(),
+        "load_average": os.getloadavg(), **common.cpu_info(),
         "registered_ops": ops,
     }
 
 
 def main(argv: List[str] = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--quick", action="store_true", help="64x192, 1 run, 2 iterations")
+    parser.add_argument("--quick", action="store_true", help="128x256, 1 run, 2 iterations")
     parser.add_argument("--sizes", nargs="+", default=["256x832", "376x1248"], help="HxW, multiples of 8")
     parser.add_argument("--iters", type=int, default=10, help="recurrent updates per call")
     parser.add_argument("--runs", type=int, default=3, help="timed calls per case (after one warm-up)")
     parser.add_argument("--threads", type=int, default=0, help="torch.set_num_threads (0: torch's default)")
+    parser.add_argument("--cpu-time", action="store_true", help="time with process CPU time (needs --threads 1)")
     parser.add_argument("--config", default="raft_msf", help="model preset name or config file")
-    parser.add_argument("--paths", nargs="+", default=["kernel", "reference"], choices=["kernel", "reference"])
+    parser.add_argument("--paths", nargs="+", default=["kernel", "bf16", "release"],
+                        choices=["kernel", "bf16", "release", "reference"])
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "model_runtime.json")
     args = parser.parse_args(argv)
     if args.quick:
-        args.sizes, args.runs, args.iters = ["64x192"], 1, 2
+        args.sizes, args.runs, args.iters = ["128x256"], 1, 2
+    if args.cpu_time and args.threads != 1:
+        parser.error("--cpu-time needs --threads 1 (CPU time equals wall time only for one thread)")
     sizes = [tuple(int(v) for v in s.lower().split("x")) for s in args.sizes]
     results = []
+    ratios = []
     for size in sizes:
         for path in args.paths:
             case = {"size": size, "path": path, "iters": args.iters, "runs": args.runs, "threads": args.threads,
-                    "config": args.config}
+                    "config": args.config, "cpu_time": args.cpu_time}
             r = _run_case(case)
             results.append(r)
             print(f"{size[0]}x{size[1]} {path:9s} median {r['median_s']:.3f} s  peak +{r['peak_rss_increase_mib']:.0f} MiB  "
                   f"enc {r['split_profiled']['encoders_ms']:.0f} ms  corr {r['split_profiled']['correlation_ms']:.0f} ms  "
-                  f"update {r['split_profiled']['update_ms']:.0f} ms  ({r['threads']} threads)", flush=True)
+                  f"update {r['split_profiled']['update_ms']:.0f} ms  ({r['threads']} threads)"
+                  + (f"  check {r['check_vs_release']}" if r["check_vs_release"] else ""), flush=True)
+        by_path = {r["path"]: r["median_s"] for r in results if tuple(r["size"]) == tuple(size)}
+        for path in ("kernel", "bf16"):
+            if path in by_path and "release" in by_path:
+                ratio = by_path["release"] / by_path[path]
+                ratios.append({"size": list(size), "path": path, "speedup_vs_release": round(ratio, 3)})
+                print(f"{size[0]}x{size[1]} {path} vs release formulation: {ratio:.2f}x", flush=True)
     report = {"benchmark": "model_runtime", "config": args.config, "quick": args.quick, "metadata": _metadata(),
-              "results": results}
+              "results": results, "ratios": ratios}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     tmp = args.out.with_name(args.out.name + ".tmp")
     tmp.write_text(json.dumps(report, indent=2) + "\n")

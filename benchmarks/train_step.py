@@ -1,4 +1,4 @@
-"""Time of one RAFT-MSF training step: C++ kernel path vs pure-torch reference path, side by side.
+"""Time of one RAFT-MSF training step: kernel path vs the release's formulation, side by side.
 
 Method:
   * One step = what :class:`raft_msf.train.Trainer` does per micro-batch with grad_accum 1:
@@ -8,10 +8,12 @@ Method:
     with KITTI-like intrinsics scaled to the crop, model in train mode, seed 0, float32.
   * Sizes: 256x832 (the paper's training crop) and 128x416 (a small crop); ``--quick``: 64x192
     and 128x416 with the small model and 2 iterations.
-  * For each size the two paths alternate (kernel, reference, kernel, ...) after one warm-up
+  * For each size the two paths alternate (kernel, release, kernel, ...) after one warm-up
     step each, so drift in machine load hits both; the median of ``--repeats`` timed steps
-    (time.perf_counter) is reported with min/max, and ratio = reference / kernel median.
-    The reference path is ``raft_msf.ops.reference_mode()``.
+    (time.perf_counter, or time.process_time with ``--cpu-time --threads 1`` on a shared
+    machine) is reported with min/max, and ratio = release / kernel median. The release path
+    is benchmarks/release.py (RAFT's grid_sample CorrBlock, pure-torch warps, RAFT's GRU,
+    float32); before timing, the two paths' losses on the same step are compared.
   * The optimizer state is shared across the two paths (timing only; the values do not matter).
   * Threads: 2 by default (the issue's target is stated at 2 threads); ``--threads 0`` keeps
     torch's default. The JSON records torch.get_num_threads(), the load average before and after
@@ -40,6 +42,9 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+#: Relative agreement of the two paths' losses on the same step (float32 reassociation).
+LOSS_CHECK_RTOL = 1e-3
 
 
 def _K(batch: int, h: int, w: int):
@@ -72,16 +77,28 @@ def main(argv=None) -> int:
     parser.add_argument("--batch", type=int, default=1)
     parser.add_argument("--repeats", type=int, default=None, help="timed steps per path and size (default 3; --quick 2)")
     parser.add_argument("--threads", type=int, default=2, help="torch.set_num_threads (default 2; 0: torch's default)")
+    parser.add_argument("--sizes", nargs="+", default=None, help="HxW crops (default 256x832 128x416)")
+    parser.add_argument("--cpu-time", action="store_true", help="time with process CPU time (needs --threads 1)")
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "train_step.json")
     args = parser.parse_args(argv)
 
     import torch
 
+    import contextlib
+
+    import common
     import raft_msf
     from raft_msf.losses import SelfSupSceneFlowLoss, StereoImages
     from raft_msf.model import RAFTMSF, RAFTMSFConfig
-    from raft_msf.ops import reference_mode
     from raft_msf.train.config import CONFIG_DIR
+    from release import release_formulation
+
+    if args.cpu_time and args.threads != 1:
+        parser.error("--cpu-time needs --threads 1 (CPU time equals wall time only for one thread)")
+    clock = time.process_time if args.cpu_time else time.perf_counter
+
+    def path_mode(name):
+        return release_formulation() if name == "release" else contextlib.nullcontext()
 
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -91,7 +108,9 @@ def main(argv=None) -> int:
     path = Path(model_yaml) if Path(model_yaml).is_file() else CONFIG_DIR / model_yaml
     iters = args.iters or (2 if args.quick else 10)
     repeats = args.repeats or (2 if args.quick else 3)
-    sizes = [(64, 192), (128, 416)] if args.quick else [(256, 832), (128, 416)]
+    sizes = [(128, 256), (128, 416)] if args.quick else [(256, 832), (128, 416)]  # every level >= 2 px (grid_sample)
+    if args.sizes:
+        sizes = [tuple(int(v) for v in s.lower().split("x")) for s in args.sizes]
     cfg = RAFTMSFConfig.from_yaml(path)
     cfg = RAFTMSFConfig.from_dict({**cfg.to_dict(), "iters": iters, "mixed_precision": False})
 
@@ -106,22 +125,27 @@ def main(argv=None) -> int:
         imgs = [torch.rand(args.batch, 3, h, w, generator=g) for _ in range(4)]
         images = StereoImages(*imgs)
         K = _K(args.batch, h, w)
-        times = {"kernel": [], "reference": []}
-        for path_name in ("kernel", "reference"):  # warm-up
-            with reference_mode(path_name == "reference"):
-                _step(model, loss_fn, opt, images, K)
+        times = {"kernel": [], "release": []}
+        state = {k: v.clone() for k, v in model.state_dict().items()}
+        losses = {}
+        for path_name in ("kernel", "release"):  # check (same weights), then this is the warm-up
+            model.load_state_dict(state)
+            with path_mode(path_name):
+                losses[path_name] = _step(model, loss_fn, opt, images, K)
+        if not abs(losses["kernel"] - losses["release"]) <= LOSS_CHECK_RTOL * abs(losses["release"]):
+            raise AssertionError(f"kernel and release losses disagree: {losses}")
         for _ in range(repeats):
-            for path_name in ("kernel", "reference"):
-                with reference_mode(path_name == "reference"):
-                    t0 = time.perf_counter()
+            for path_name in ("kernel", "release"):
+                with path_mode(path_name):
+                    t0 = clock()
                     _step(model, loss_fn, opt, images, K)
-                    times[path_name].append(time.perf_counter() - t0)
+                    times[path_name].append(clock() - t0)
         summary = {
             p: {"median_s": statistics.median(v), "min_s": min(v), "max_s": max(v), "runs": len(v)} for p, v in times.items()
         }
-        ratio = summary["reference"]["median_s"] / summary["kernel"]["median_s"]
-        cases.append({"height": h, "width": w, **summary, "ratio_reference_over_kernel": ratio})
-        print(f"{h}x{w}: kernel {summary['kernel']['median_s']:.3f} s, reference {summary['reference']['median_s']:.3f} s, "
+        ratio = summary["release"]["median_s"] / summary["kernel"]["median_s"]
+        cases.append({"height": h, "width": w, **summary, "losses_first_step": losses, "ratio_release_over_kernel": ratio})
+        print(f"{h}x{w}: kernel {summary['kernel']['median_s']:.3f} s, release {summary['release']['median_s']:.3f} s, "
               f"ratio {ratio:.2f}x  (threads {torch.get_num_threads()}, iters {iters}, batch {args.batch})", flush=True)
 
     report = {
@@ -133,6 +157,8 @@ def main(argv=None) -> int:
         "platform": platform.platform(),
         "cpu_count": os.cpu_count(),
         "num_threads": torch.get_num_threads(),
+        "clock": "process_cpu" if args.cpu_time else "wall",
+        **common.cpu_info(),
         "load_average_before": load_before,
         "load_average_after": os.getloadavg(),
         "wall_s": time.perf_counter() - started,

@@ -51,7 +51,9 @@ class RAFTMSFConfig:
             release); False uses sigmoid(logit) * max_disp for every lookup.
         iters: recurrent updates per forward pass.
         mixed_precision: autocast (bfloat16 on CPU, float16 on CUDA) around the encoders and the
-            update block; correlation, geometry and upsampling stay in float32.
+            update block; correlation, geometry and upsampling stay in float32. On CPUs with
+            AMX-BF16 / AVX512-BF16, eval-mode calls without autograd run bf16 channels-last
+            copies of those modules instead (raft_msf.model.bf16).
     Geometry:
         baseline: stereo baseline in metres that relates disparity to depth (KITTI: 0.54).
         max_disp: disparity cap as a fraction of image width: disp = sigmoid(logit) * max_disp.

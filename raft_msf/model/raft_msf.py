@@ -26,6 +26,7 @@ from torch.profiler import record_function
 
 from ..geometry import KITTI_BASELINE_M, MAX_DISP_FRACTION, check_intrinsics, scale_intrinsics
 from ..ops import AlternateCorrBlock, CorrBlock, project_scene_flow
+from .bf16 import Bf16Runner, cpu_has_native_bf16
 from .config import DispInit, RAFTMSFConfig
 from .encoder import BasicEncoder
 from .update import UpdateBlock
@@ -145,8 +146,23 @@ class RAFTMSF(nn.Module):
         return self.config.iters
 
     # ---- helpers -----------------------------------------------------------------------------
+    def _native_bf16(self, like: Tensor) -> bool:
+        """The bf16 inference path of :mod:`raft_msf.model.bf16` applies to this call."""
+        return (self.config.mixed_precision and like.device.type == "cpu" and not self.training
+                and not torch.is_grad_enabled() and cpu_has_native_bf16())
+
+    def _stage(self, name: str, like: Tensor):
+        """The sub-module ``name`` (fnet, cnet, disp_init_head, update_block) as this call runs it."""
+        module = getattr(self, name)
+        if not self._native_bf16(like):
+            return module
+        runners = self.__dict__.setdefault("_bf16_runners", {})
+        if name not in runners or runners[name].module is not module:
+            runners[name] = Bf16Runner(module)
+        return runners[name]
+
     def _autocast(self, like: Tensor) -> ContextManager[Any]:
-        if not self.config.mixed_precision:
+        if not self.config.mixed_precision or self._native_bf16(like):
             return contextlib.nullcontext()
         dtype = torch.bfloat16 if like.device.type == "cpu" else torch.float16
         return torch.autocast(device_type=like.device.type, dtype=dtype)
@@ -168,7 +184,14 @@ class RAFTMSF(nn.Module):
             )
         if not isinstance(K, Tensor):
             raise ValueError(f"{name_k} must be a (B, 3, 3) tensor, got {type(K).__name__}")
-        check_intrinsics(K, name_k)
+        if torch.compiler.is_compiling():
+            # The value check stays in the graph (no .item() graph break); it raises at run time.
+            if K.dim() != 3 or K.shape[-2:] != (3, 3):
+                raise ValueError(f"{name_k} must be a (B, 3, 3) intrinsics tensor, got shape {tuple(K.shape)}")
+            torch._assert_async(torch.all(K[:, 0, 0] > 0) & torch.all(K[:, 1, 1] > 0),
+                                f"{name_k} must have positive focal lengths f_x, f_y")
+        else:
+            check_intrinsics(K, name_k)
         if K.shape[0] != img1.shape[0]:
             raise ValueError(f"{name_k} has batch {K.shape[0]} but the images have batch {img1.shape[0]}")
 
@@ -190,8 +213,8 @@ class RAFTMSF(nn.Module):
         self._check_inputs(img1, img2, K)
         b = img1.shape[0]
         with record_function("raft_msf.encoders"), self._autocast(img1):
-            fmaps = self.fnet(torch.cat([img1, img2], dim=0))
-            ctx = self.cnet(img1)
+            fmaps = self._stage("fnet", img1)(torch.cat([img1, img2], dim=0))
+            ctx = self._stage("cnet", img1)(img1)
         fmap1, fmap2 = fmaps.float().split(b, dim=0)
         return self._estimate(fmap1, fmap2, ctx, K, img1.shape[-2:], iters)
 
@@ -212,8 +235,8 @@ class RAFTMSF(nn.Module):
         self._check_inputs(img1, img2, K2, "K2")
         b = img1.shape[0]
         with record_function("raft_msf.encoders"), self._autocast(img1):
-            fmaps = self.fnet(torch.cat([img1, img2], dim=0))
-            ctx = self.cnet(torch.cat([img1, img2], dim=0))
+            fmaps = self._stage("fnet", img1)(torch.cat([img1, img2], dim=0))
+            ctx = self._stage("cnet", img1)(torch.cat([img1, img2], dim=0))
         fmaps = fmaps.float()
         fmap1, fmap2 = fmaps.split(b, dim=0)
         out = self._estimate(fmaps, torch.cat([fmap2, fmap1], dim=0), ctx, torch.cat([K, K2], dim=0),
@@ -240,7 +263,7 @@ class RAFTMSF(nn.Module):
             net, inp = torch.split(ctx, [cfg.hidden_dim, cfg.context_dim], dim=1)
             net = torch.tanh(net)
             inp = torch.relu(inp)
-            disp_logit = self.disp_init_head(fmap1).float()
+            disp_logit = self._stage("disp_init_head", fmap1)(fmap1).float()
         sf = fmap1.new_zeros(b, 3, h8, w8)
 
         disps, sfs, flows = [], [], []
@@ -258,7 +281,8 @@ class RAFTMSF(nn.Module):
             with record_function("raft_msf.corr_lookup"):
                 corr = corr_fn(coords.detach())
             with record_function("raft_msf.update"), self._autocast(fmap1):
-                net, mask, delta_logit, delta_sf = self.update_block(net, inp, corr, flow8.detach(), logit_in, sf)
+                net, mask, delta_logit, delta_sf = self._stage("update_block", fmap1)(
+                    net, inp, corr, flow8.detach(), logit_in, sf)
             base = disp_logit if (itr == 0 and cfg.disp_init_grad) else logit_in
             disp_logit = base + delta_logit.float()
             sf = sf + delta_sf.float()

@@ -6,9 +6,10 @@ small CPU model uses the same classes.
 
 from __future__ import annotations
 
-from typing import Sequence, Tuple
+from typing import Dict, Sequence, Tuple
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 __all__ = ["MotionEncoder", "SepConvGRU", "UpdateHead", "UpdateBlock"]
@@ -58,25 +59,49 @@ class MotionEncoder(nn.Module):
 class SepConvGRU(nn.Module):
     """Separable convolutional GRU (RAFT): a 1x5 pass then a 5x1 pass, each
     z = sigma(conv_z[h, x]), r = sigma(conv_r[h, x]), q = tanh(conv_q[r*h, x]), h = (1 - z) h + z q.
+
+    Execution: z and r come from one convolution over [h, x] with conv_z's and conv_r's weights
+    stacked along the output channels (one read of [h, x], one sigmoid), and the update is
+    ``torch.lerp(h, q, z)``. The parameters stay the six separate convs (the released
+    state-dict layout); the stacked weights are rebuilt per call while grad mode is on or
+    under torch.compile (which folds them into the graph), and
+    cached (keyed by the parameters' storage and version) under no_grad / inference_mode
+    (parameters that are themselves inference tensors have no version: no cache).
     """
 
     def __init__(self, hidden_dim: int = 128, input_dim: int = 256):
         super().__init__()
         ch = hidden_dim + input_dim
+        self.hidden_dim = hidden_dim
         self.convz1 = nn.Conv2d(ch, hidden_dim, (1, 5), padding=(0, 2))
         self.convr1 = nn.Conv2d(ch, hidden_dim, (1, 5), padding=(0, 2))
         self.convq1 = nn.Conv2d(ch, hidden_dim, (1, 5), padding=(0, 2))
         self.convz2 = nn.Conv2d(ch, hidden_dim, (5, 1), padding=(2, 0))
         self.convr2 = nn.Conv2d(ch, hidden_dim, (5, 1), padding=(2, 0))
         self.convq2 = nn.Conv2d(ch, hidden_dim, (5, 1), padding=(2, 0))
+        self._zr_cache: Dict[int, Tuple[tuple, Tensor, Tensor]] = {}
 
-    @staticmethod
-    def _step(h: Tensor, x: Tensor, convz: nn.Conv2d, convr: nn.Conv2d, convq: nn.Conv2d) -> Tensor:
-        hx = torch.cat([h, x], dim=1)
-        z = torch.sigmoid(convz(hx))
-        r = torch.sigmoid(convr(hx))
+    def _zr_params(self, convz: nn.Conv2d, convr: nn.Conv2d) -> Tuple[Tensor, Tensor]:
+        """conv_z's and conv_r's weights and biases stacked (z first)."""
+        if torch.compiler.is_compiling() or torch.is_grad_enabled():
+            return torch.cat([convz.weight, convr.weight]), torch.cat([convz.bias, convr.bias])
+        tensors = (convz.weight, convr.weight, convz.bias, convr.bias)
+        if any(t.is_inference() for t in tensors):  # inference tensors have no version counter
+            return torch.cat([convz.weight, convr.weight]), torch.cat([convz.bias, convr.bias])
+        key = tuple((t.data_ptr(), t._version, t.dtype, t.device) for t in tensors)
+        cached = self._zr_cache.get(id(convz))
+        if cached is None or cached[0] != key:
+            with torch.no_grad():
+                cached = (key, torch.cat([convz.weight, convr.weight]), torch.cat([convz.bias, convr.bias]))
+            self._zr_cache[id(convz)] = cached
+        return cached[1], cached[2]
+
+    def _step(self, h: Tensor, x: Tensor, convz: nn.Conv2d, convr: nn.Conv2d, convq: nn.Conv2d) -> Tensor:
+        weight, bias = self._zr_params(convz, convr)
+        zr = torch.sigmoid(F.conv2d(torch.cat([h, x], dim=1), weight, bias, padding=convz.padding))
+        z, r = zr.split(self.hidden_dim, dim=1)
         q = torch.tanh(convq(torch.cat([r * h, x], dim=1)))
-        return (1 - z) * h + z * q
+        return torch.lerp(h, q, z)
 
     def forward(self, h: Tensor, x: Tensor) -> Tensor:
         h = self._step(h, x, self.convz1, self.convr1, self.convq1)

@@ -1,0 +1,69 @@
+"""The RAFT-MSF release's formulation, written out, as the baseline of the model benchmarks.
+
+``release_formulation()`` makes a RAFTMSF call run what the release runs: RAFT's CorrBlock
+(matmul volume / sqrt(C), avg_pool2d pyramid, grid_sample lookups with RAFT's meshgrid delta),
+the pure-torch warps (raft_msf.ops.reference_mode) and RAFT's SepConvGRU (separate z, r, q
+convs, (1 - z) h + z q), float32, contiguous. Everything else (encoders, heads, upsampling) is
+the same module code on both sides.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from typing import Iterator
+from unittest import mock
+
+import torch
+import torch.nn.functional as F
+
+from raft_msf.model import raft_msf as raft_msf_model
+from raft_msf.model.update import SepConvGRU
+from raft_msf.ops import reference_mode
+
+
+class RAFTCorrBlock:
+    """RAFT core/corr.py CorrBlock (all-pairs volume, grid_sample lookups)."""
+
+    def __init__(self, fmap1, fmap2, num_levels=4, radius=4):
+        self.num_levels, self.radius = num_levels, radius
+        b, c, h, w = fmap1.shape
+        corr = torch.matmul(fmap1.reshape(b, c, h * w).transpose(1, 2), fmap2.reshape(b, c, h * w))
+        corr = corr.view(b * h * w, 1, h, w) / torch.sqrt(torch.tensor(c).float())
+        self.pyramid = [corr]
+        for _ in range(num_levels - 1):
+            corr = F.avg_pool2d(corr, 2, stride=2)
+            self.pyramid.append(corr)
+
+    def __call__(self, coords):
+        r = self.radius
+        coords = coords.permute(0, 2, 3, 1)
+        b, h1, w1, _ = coords.shape
+        out = []
+        for i, corr in enumerate(self.pyramid):
+            d = torch.linspace(-r, r, 2 * r + 1, device=coords.device)
+            delta = torch.stack(torch.meshgrid(d, d, indexing="ij"), dim=-1)
+            grid = coords.reshape(b * h1 * w1, 1, 1, 2) / 2**i + delta.view(1, 2 * r + 1, 2 * r + 1, 2)
+            H, W = corr.shape[-2:]
+            xg, yg = grid.split([1, 1], dim=-1)
+            grid = torch.cat([2 * xg / (W - 1) - 1, 2 * yg / (H - 1) - 1], dim=-1)
+            out.append(F.grid_sample(corr, grid, align_corners=True).view(b, h1, w1, -1))
+        return torch.cat(out, dim=-1).permute(0, 3, 1, 2).contiguous().float()
+
+
+def release_gru_forward(gru: SepConvGRU, h, x):
+    """RAFT core/update.py SepConvGRU.forward with the module's own convs."""
+    for convz, convr, convq in ((gru.convz1, gru.convr1, gru.convq1), (gru.convz2, gru.convr2, gru.convq2)):
+        hx = torch.cat([h, x], dim=1)
+        z = torch.sigmoid(convz(hx))
+        r = torch.sigmoid(convr(hx))
+        q = torch.tanh(convq(torch.cat([r * h, x], dim=1)))
+        h = (1 - z) * h + z * q
+    return h
+
+
+@contextlib.contextmanager
+def release_formulation() -> Iterator[None]:
+    """Run RAFTMSF calls in the release's formulation (see the module docstring)."""
+    with reference_mode(True), mock.patch.object(raft_msf_model, "CorrBlock", RAFTCorrBlock), \
+            mock.patch.object(SepConvGRU, "forward", release_gru_forward):
+        yield

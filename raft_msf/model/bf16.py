@@ -1,0 +1,82 @@
+"""Optional bfloat16 inference on CPUs with native bf16 matrix units (AMX-BF16 or AVX512-BF16).
+
+With ``mixed_precision=True``, an eval-mode model called without autograd (``torch.no_grad`` /
+``torch.inference_mode``) on such a CPU runs its encoders, disparity-init head and update
+block as bfloat16 channels-last copies (oneDNN's AMX / AVX512-BF16 convolutions), built once
+and rebuilt whenever a parameter or buffer of the original changes (by storage or version).
+Inputs are converted on entry and outputs returned as contiguous float32, so correlation,
+geometry and upsampling stay float32 as with autocast. Elsewhere ``mixed_precision`` keeps
+autocast. The accuracy of this path against float32 is measured in benchmarks/README.md.
+"""
+
+from __future__ import annotations
+
+import copy
+import functools
+import itertools
+from typing import Any, Optional, Tuple
+
+import torch
+from torch import Tensor, nn
+
+__all__ = ["cpu_has_native_bf16", "Bf16Runner"]
+
+#: /proc/cpuinfo flags of native bf16 matrix arithmetic.
+NATIVE_BF16_FLAGS = ("amx_bf16", "avx512_bf16")
+
+
+@functools.lru_cache(maxsize=None)
+def cpu_has_native_bf16() -> bool:
+    """True when the CPU advertises AMX-BF16 or AVX512-BF16 (Linux /proc/cpuinfo; False elsewhere)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("flags"):
+                    flags = set(line.split(":", 1)[1].split())
+                    return any(flag in flags for flag in NATIVE_BF16_FLAGS)
+    except OSError:
+        pass
+    return False
+
+
+def _to_bf16(value: Any) -> Any:
+    if isinstance(value, Tensor) and value.is_floating_point():
+        if value.dim() == 4:
+            return value.to(torch.bfloat16, memory_format=torch.channels_last)
+        return value.to(torch.bfloat16)
+    return value
+
+
+def _to_float(value: Any) -> Any:
+    if isinstance(value, Tensor) and value.is_floating_point():
+        return value.to(torch.float32).contiguous()
+    if isinstance(value, tuple):
+        return tuple(_to_float(v) for v in value)
+    return value
+
+
+class Bf16Runner:
+    """Calls a bfloat16 channels-last copy of ``module`` on float32 inputs; returns float32 contiguous outputs."""
+
+    def __init__(self, module: nn.Module):
+        self.module = module
+        self._key: Optional[Tuple] = None
+        self._copy: Optional[nn.Module] = None
+
+    def _state_key(self) -> Tuple:
+        tensors = itertools.chain(self.module.parameters(), self.module.buffers())
+        # Inference tensors (made under inference_mode) have no version counter: storage only.
+        return tuple((t.data_ptr(), None if t.is_inference() else t._version) for t in tensors) + (
+            self.module.training,)
+
+    def copy(self) -> nn.Module:
+        """The bf16 channels-last copy, rebuilt if the original changed since the last call."""
+        key = self._state_key()
+        if self._copy is None or key != self._key:
+            with torch.inference_mode(False), torch.no_grad():  # versioned tensors: the GRU caches on them
+                self._copy = copy.deepcopy(self.module).to(torch.bfloat16, memory_format=torch.channels_last)
+            self._key = key
+        return self._copy
+
+    def __call__(self, *args: Any) -> Any:
+        return _to_float(self.copy()(*(_to_bf16(a) for a in args)))
