@@ -13,8 +13,8 @@ __all__ = ["DemoConfig", "DEMO_PRESETS", "demo_config"]
 class DemoConfig:
     """Options of ``raft-msf demo`` (each field is a command-line option of the same name).
 
-    The defaults finish in about ten minutes on 2 CPU cores (``--preset long``: about 40
-    minutes); raise ``train_steps``, the data sizes or the image size for a longer, better run.
+    The defaults finish in about ten minutes on 2 CPU cores (``--preset long``: about half
+    an hour); raise ``train_steps``, the data sizes or the image size for a longer, better run.
     ``train_overrides`` are extra ``key.sub=value`` settings of the training config (``--set``),
     applied after the demo's own, e.g. ``loss.sf_smooth_weight=200`` or ``model.mask_init=default``.
     ``finetune_pairs`` > 0 adds the semi-supervised stage: that many labelled synthetic pairs (of
@@ -71,8 +71,8 @@ class DemoConfig:
 #: Named starting points: field values that differ from the defaults.
 DEMO_PRESETS: Dict[str, Dict[str, Any]] = {
     "default": {},
-    # About 40 minutes on 2 cores: twice the drives, three times the steps.
-    "long": {"num_sequences": 12, "train_steps": 1500},
+    # About half an hour on 2 cores: twice the drives, twice the steps.
+    "long": {"num_sequences": 12, "train_steps": 1000},
 }
 
 
