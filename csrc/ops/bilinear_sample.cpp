@@ -15,7 +15,7 @@
 //   grad_samples (B, C, Ho, Wo); image is needed only when coords_grad; (height, width) are the
 //   image's. grad_image (B, C, height, width) when image_grad, else an empty (0,) tensor;
 //   grad_coords (B, 2, Ho, Wo) when coords_grad, else empty. grad_image is a scatter reduced
-//   deterministically (bit-for-bit repeatable for a given thread count).
+//   deterministically (the same bits on any thread count).
 #include <torch/library.h>
 
 TORCH_LIBRARY_FRAGMENT(raft_msf, m) {

@@ -55,8 +55,8 @@
 //   lookups, grads[t] (B, L*K*K, H1, W1) of any strides (expanded ones too). One pass over
 //   the query rows: per row and level the lookups' lattice gradients are summed in list order
 //   into a tile over the bounding box of the row's windows, then GEMV / rank-1 updates with
-//   the channels-last features; fmap2's side in one buffer per chunk (chunks = threads),
-//   reduced in chunk order. Zeros for a gradient not asked for.
+//   the channels-last features; fmap2's side in one buffer per chunk (chunks by problem size,
+//   never by thread count), reduced in chunk order. Zeros for a gradient not asked for.
 //
 // corr_lookup_alt(fmap1, fmap2, coords, num_levels, radius, scale) -> Tensor
 //   Same output as corr_lookup(corr_pyramid(fmap1, fmap2, num_levels, scale), coords, radius)
@@ -68,6 +68,6 @@
 //   (grad_fmap1, grad_fmap2, grad_coords); zeros for a gradient not asked for. Needs fmap2
 //   for grad_fmap1, fmap1 for grad_fmap2 and both for grad_coords. grad_fmap1 is written
 //   per query pixel (owner computes); grad_fmap2 is accumulated into one buffer per
-//   parallel chunk (chunks = torch.get_num_threads()) reduced in a fixed order:
-//   deterministic for a given thread count, no atomics.
+//   chunk (chunks by problem size, never by thread count) reduced in a fixed order: the same
+//   bits on any thread count, no atomics.
 #pragma once

@@ -7,8 +7,8 @@
 //   Returns:
 //     out (B, C, H, W): every source pixel p adds values[:, p] to the up-to-4 pixels around
 //       p + flow[p] with bilinear weights; targets outside the map and non-finite flow vectors are
-//       dropped. The scatter is reduced deterministically (bit-for-bit repeatable for a given
-//       thread count).
+//       dropped. The scatter is reduced deterministically (the same bits on any thread
+//       count).
 //
 // _forward_splat_backward(grad_out, flow, values?, flow_grad, values_grad) -> (grad_flow, grad_values)
 //   grad_out (B, C, H, W); values is needed only for flow_grad (None = ones). Both gradients are gathers owned per source pixel (deterministic):

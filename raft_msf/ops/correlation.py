@@ -33,6 +33,7 @@ import torch
 from torch import Tensor
 
 from . import reference
+from ._autograd import register_first_order_only
 from ._dispatch import use_reference
 
 __all__ = ["corr_pyramid", "corr_lookup", "corr_lookup_alt", "CorrBlock", "AlternateCorrBlock"]
@@ -376,6 +377,20 @@ torch.library.register_autograd(
     "raft_msf::_corr_lookup_fused", _corr_lookup_fused_backward, setup_context=_corr_lookup_fused_setup
 )
 
+for _name, _public in (("_corr_pyramid_backward", "corr_pyramid"), ("_corr_lookup_backward", "corr_lookup"),
+                       ("_corr_lookup_alt_backward", "corr_lookup_alt"),
+                       ("_corr_lookup_fused_backward", "CorrBlock (fused_backward='per_lookup')"),
+                       ("_corr_block_backward", "CorrBlock")):
+    register_first_order_only(_name, _public)
+
+
+def _pool2x2(t: Tensor) -> Tensor:
+    """2x2 average pool (floor) of a (B, C, H, W) map; a map without elements (C = 0) pools to an
+    empty map of the pooled shape (avg_pool2d refuses C = 0)."""
+    if t.numel() == 0:
+        return t.new_empty(t.shape[0], t.shape[1], t.shape[2] // 2, t.shape[3] // 2)
+    return torch.nn.functional.avg_pool2d(t, 2, stride=2)
+
 
 # --------------------------------------------------------------------------------------------
 # RAFT's blocks
@@ -497,9 +512,16 @@ class CorrBlock:
               inside its windows), autograd sums them and the pyramid backward turns them into
               fmap gradients with one GEMM per level.
 
-            Double backward (``create_graph=True`` through a lookup) is not supported by any
-            mode. ``retain_graph=True`` and repeated backward passes work; coords that require
-            grad get their gradient in every mode.
+            Double backward is not supported by any mode: ``True`` raises as soon as a backward
+            runs with ``create_graph=True``, the other modes when the gradients are
+            differentiated. ``retain_graph=True`` and repeated backward passes work; coords that
+            require grad get their gradient in every mode.
+
+            Under ``torch.compile`` (``torch.compiler.is_compiling()``) the default mode runs as
+            ``"per_lookup"``: the deferred backward gathers the lookups' gradients in Python
+            state across autograd nodes, which cannot be traced. On the reference path (other
+            devices, :func:`raft_msf.ops.reference_mode`) every mode runs the pure-torch
+            pyramid and lookup, differentiated by autograd (gradients to fmap1, fmap2, coords).
 
     ``block(coords)`` with coords (Tensor[B, 2, H1, W1]) returns (Tensor[B, L*K*K, H1, W1]);
     ``block.out_channels`` is L*K*K; ``block.corr_pyramid`` holds the levels.
@@ -527,8 +549,13 @@ class CorrBlock:
         mode = "dense" if fused_backward is False else ("per_lookup" if fused_backward == "per_lookup" else "deferred")
         if not needs_grad or use_reference(fmap1, fmap2):
             mode = "dense"
+        elif mode == "deferred" and torch.compiler.is_compiling():
+            mode = "per_lookup"
         self._mode = mode
         self._batch_hw = (fmap1.shape[0], fmap1.shape[2], fmap1.shape[3])
+        self._fmaps = (fmap1, fmap2)
+        self._reference_pyramid: Optional[List[Tensor]] = None
+        self._fused_operands: Optional[tuple] = None
         if mode == "dense":
             self.corr_pyramid = corr_pyramid(fmap1, fmap2, num_levels, self.scale)
             return
@@ -539,29 +566,46 @@ class CorrBlock:
             return
         with torch.no_grad():
             self.corr_pyramid = corr_pyramid(fmap1, fmap2, num_levels, self.scale)
-        # Differentiable channels-last operands of the per-lookup volume-free backward, built
-        # once per block: autograd sums the lookups' gradients into them and runs the permutes
-        # and pools backward only once.
-        b, c, h1, w1 = fmap1.shape
-        self._fmap1_cl = (fmap1 * self.scale).reshape(b, c, h1 * w1).transpose(1, 2).contiguous()
-        pooled, level = [], fmap2
-        for l in range(num_levels):
-            if l:
-                level = torch.nn.functional.avg_pool2d(level, 2, stride=2)
-            pooled.append(level.permute(0, 2, 3, 1).contiguous())
-        self._fmap2_cl = pooled
+        self._fused()
+
+    def _fused(self) -> tuple:
+        """Differentiable channels-last operands of the per-lookup volume-free backward, built once
+        per block: autograd sums the lookups' gradients into them and runs the permutes and pools
+        backward only once."""
+        if self._fused_operands is None:
+            fmap1, fmap2 = self._fmaps
+            b, c, h1, w1 = fmap1.shape
+            fmap1_cl = (fmap1 * self.scale).reshape(b, c, h1 * w1).transpose(1, 2).contiguous()
+            pooled, level = [], fmap2
+            for l in range(self.num_levels):
+                if l:
+                    level = _pool2x2(level)
+                pooled.append(level.permute(0, 2, 3, 1).contiguous())
+            self._fused_operands = (fmap1_cl, pooled)
+        return self._fused_operands
+
+    def _reference_lookup(self, coords: Tensor) -> Tensor:
+        """The pure-torch stand-in of the kernel modes, gradients to fmap1 and fmap2 included (the
+        kernel modes' levels carry no autograd of their own)."""
+        if self._reference_pyramid is None:
+            fmap1, fmap2 = self._fmaps
+            self._reference_pyramid = reference.corr_pyramid(fmap1, fmap2, self.num_levels, self.scale)
+        return corr_lookup(self._reference_pyramid, coords, self.radius)
 
     def __call__(self, coords: Tensor) -> Tensor:
-        if self._mode == "dense" or use_reference(coords):
+        if self._mode == "dense":
             return corr_lookup(self.corr_pyramid, coords, self.radius)
+        if use_reference(coords):
+            return self._reference_lookup(coords)
         _check_pyramid(self.corr_pyramid, coords, self.radius)
         b, h1, w1 = self._batch_hw
         _check_coords(coords, b, h1, w1)
-        if self._mode == "deferred":
+        if self._mode == "deferred" and not torch.compiler.is_compiling():
             if not torch.is_grad_enabled():
                 return _ops.corr_lookup(self.corr_pyramid, coords, self.radius)
             return _BlockLookupFn.apply(self._token, coords, self.radius, self._state, *self.corr_pyramid)
-        return _ops._corr_lookup_fused(self.corr_pyramid, self._fmap1_cl, self._fmap2_cl, coords, self.radius)
+        fmap1_cl, fmap2_cl = self._fused()
+        return _ops._corr_lookup_fused(self.corr_pyramid, fmap1_cl, fmap2_cl, coords, self.radius)
 
 
 class AlternateCorrBlock:

@@ -58,6 +58,9 @@ def _sample_flat(flat: Tensor, height: int, width: int, x: Tensor, y: Tensor) ->
             inside = (xi >= 0) & (xi <= width - 1) & (yi >= 0) & (yi <= height - 1)
             index = (yi.clamp(0, height - 1) * width + xi.clamp(0, width - 1)).long()
             taps = flat.gather(2, index.unsqueeze(1).expand(n, c, index.shape[1]))
+            # A tap outside the map is dropped, not multiplied by a zero weight: the clamped index
+            # reads a border pixel, and an Inf there would give Inf * 0 = NaN (value and gradient).
+            taps = torch.where(inside.unsqueeze(1), taps, taps.new_zeros(()))
             out = out + taps * (wx * wy * inside).unsqueeze(1)
     return out
 
@@ -192,7 +195,14 @@ def project_scene_flow(
     """
     b, _, h, w = disp.shape
     fx = K[:, 0, 0].view(b, 1, 1)
-    depth = (fx * baseline / (disp.reshape(b, 1, h * w) * w + 1e-8)).clamp(min_depth, max_depth)
+    denom = disp.reshape(b, 1, h * w) * w + 1e-8
+    raw = fx * baseline / denom
+    # Where the depth clamp is active (or raw is NaN) the gradient is exactly zero: the division is
+    # differentiated only where the clamp lets it through, since d raw / d denom = -raw / denom is
+    # Inf or NaN at denom = 0 and 0 * Inf would leak NaN.
+    active = (raw >= min_depth) & (raw <= max_depth)
+    depth = torch.where(active, fx * baseline / torch.where(active, denom, torch.ones_like(denom)),
+                        raw.detach().clamp(min_depth, max_depth))
     pixels = _pixel_grid(b, h, w, disp)
     points = depth * torch.linalg.solve(K, pixels) + sf.reshape(b, 3, h * w)
     projected = torch.bmm(K, points)
@@ -252,6 +262,8 @@ def forward_splat(flow: Tensor, values: Optional[Tensor] = None) -> Tensor:
             yi = y0 + dy
             inside = (xi >= 0) & (xi <= w - 1) & (yi >= 0) & (yi <= h - 1)
             index = (yi.clamp(0, h - 1) * w + xi.clamp(0, w - 1)).long()
-            contribution = flat_values * (wx * wy * inside).unsqueeze(1)
+            # values splatted outside the map are dropped, not multiplied by a zero weight (NaN * 0 = NaN)
+            kept = torch.where(inside.unsqueeze(1), flat_values, flat_values.new_zeros(()))
+            contribution = kept * (wx * wy * inside).unsqueeze(1)
             out = out.scatter_add(2, index.unsqueeze(1).expand(b, c, h * w), contribution)
     return out.view(b, c, h, w)

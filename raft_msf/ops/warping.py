@@ -16,9 +16,8 @@ differentiated by torch autograd. Kernel gradients are first order only: a doubl
 Determinism: forward passes and the gradients owned by one output pixel are computed pixel by pixel.
 The scatters (the image gradient of sampling / warping, the splat forward) accumulate per chunk and
 add the chunks in a fixed order (each chunk's scratch plane is zeroed and added only over the
-rows its points can touch), so they are bit-for-bit repeatable for a given
-``torch.get_num_threads()``; with a batch at least as large as the thread count there is one chunk
-per batch element and the result does not depend on the thread count at all.
+rows its points can touch). The chunks are cut by the problem size alone, never by the thread
+count, so every output and gradient has the same bits on any ``torch.get_num_threads()``.
 """
 
 from __future__ import annotations
@@ -30,6 +29,7 @@ from torch import Tensor
 
 from ..geometry import KITTI_BASELINE_M, MAX_DEPTH_M, MIN_DEPTH_M
 from . import reference
+from ._autograd import register_first_order_only
 from ._dispatch import use_reference
 
 __all__ = ["project_scene_flow", "bilinear_sample", "warp_by_scene_flow", "forward_splat"]
@@ -214,6 +214,19 @@ def _sum_grads(grads: Sequence[Optional[Tensor]]) -> Optional[Tensor]:
     return total
 
 
+def _k_not_differentiable(op: str) -> RuntimeError:
+    return RuntimeError(
+        f"{op}: K is not differentiable (it requires grad here); gradients go to disp and sf"
+        f"{' and image' if op == 'warp_by_scene_flow' else ''} only: pass K.detach()"
+    )
+
+
+def _refuse_k_grad(K: Tensor, op: str) -> None:
+    """Both paths refuse a K that requires grad (the kernels have no K gradient; the reference would)."""
+    if isinstance(K, Tensor) and K.requires_grad and torch.is_grad_enabled():
+        raise _k_not_differentiable(op)
+
+
 def _project_setup_context(ctx, inputs, output):
     disp, sf, K, baseline, min_depth, max_depth = inputs
     ctx.depth_args = (baseline, min_depth, max_depth)
@@ -222,6 +235,8 @@ def _project_setup_context(ctx, inputs, output):
 
 
 def _project_backward(ctx, grad_coords, grad_flow):
+    if ctx.needs_input_grad[2]:
+        raise _k_not_differentiable("project_scene_flow")
     disp, sf, K = ctx.saved_tensors
     grad = _sum_grads((grad_coords, grad_flow))  # flow = coords - p, so both reach coords
     if grad is None:
@@ -268,6 +283,8 @@ def _warp_setup_context(ctx, inputs, output):
 
 
 def _warp_backward(ctx, grad_warped, grad_mask):
+    if ctx.needs_input_grad[3]:
+        raise _k_not_differentiable("warp_by_scene_flow")
     image, disp, sf, K = ctx.saved_tensors
     if grad_warped is None:
         return None, None, None, None, None, None, None
@@ -301,19 +318,8 @@ def _splat_backward(ctx, grad_out):
 torch.library.register_autograd("raft_msf::forward_splat", _splat_backward, setup_context=_splat_setup_context)
 
 
-def _register_no_double_backward(name: str) -> None:
-    """The backward ops are first order only: differentiating them raises instead of silently giving 0."""
-
-    def backward(ctx, *grads):
-        raise RuntimeError(f"raft_msf::{name} is not differentiable: double backward (create_graph=True then "
-                           f"backward again) of the warping ops is not supported")
-
-    torch.library.register_autograd(f"raft_msf::{name}", backward, setup_context=lambda ctx, inputs, output: None)
-
-
-for _name in ("_project_scene_flow_backward", "_bilinear_sample_backward", "_warp_by_scene_flow_backward",
-              "_forward_splat_backward"):
-    _register_no_double_backward(_name)
+for _name in ("project_scene_flow", "bilinear_sample", "warp_by_scene_flow", "forward_splat"):
+    register_first_order_only(f"_{_name}_backward", _name)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -343,7 +349,9 @@ def project_scene_flow(
         the projection divides by max(z', min_depth), so points behind the camera land far away.
         flow (Tensor[B, 2, H, W]): the induced optical flow p' - p in pixels.
 
-    Differentiable in disp and sf (zero where a clamp is active); K is not differentiated.
+    Differentiable in disp and sf (exactly zero where a clamp is active, finite everywhere); K is
+    not differentiable: a K that requires grad (with grad mode on) raises a RuntimeError on every
+    path, so the kernels and the reference behave alike.
 
     Example:
         >>> disp = torch.full((1, 1, 4, 6), 0.05); sf = torch.zeros(1, 3, 4, 6)
@@ -352,6 +360,7 @@ def project_scene_flow(
         >>> coords.shape, float(flow.abs().max()) < 1e-4
         (torch.Size([1, 2, 4, 6]), True)
     """
+    _refuse_k_grad(K, "project_scene_flow")
     if use_reference(disp, sf, K):
         _check_geometry(disp, sf, K, baseline, min_depth, max_depth)
         return reference.project_scene_flow(disp, sf, K, baseline, min_depth, max_depth)
@@ -410,7 +419,7 @@ def warp_by_scene_flow(
     Returns:
         warped (Tensor[B, C, H, W]) and mask (Tensor[B, 1, H, W]) as :func:`bilinear_sample` gives.
 
-    Differentiable in image, disp and sf.
+    Differentiable in image, disp and sf; K is not differentiable (as in :func:`project_scene_flow`).
 
     Example:
         >>> image = torch.rand(1, 3, 4, 6); disp = torch.full((1, 1, 4, 6), 0.05)
@@ -419,6 +428,7 @@ def warp_by_scene_flow(
         >>> warped.shape, mask.shape
         (torch.Size([1, 3, 4, 6]), torch.Size([1, 1, 4, 6]))
     """
+    _refuse_k_grad(K, "warp_by_scene_flow")
     if use_reference(image, disp, sf, K):
         _check_geometry(disp, sf, K, baseline, min_depth, max_depth)
         _check_image(image, disp)

@@ -8,8 +8,8 @@
 //   d f1[n]  += sum_q G[q] * pool_l(fmap2)[q]        (f1 = scale * fmap1, channels-last)
 //   d pool_l(fmap2)[q] += G[q] * f1[n]
 // as contiguous C-length loops on channels-last copies. Rows are owned by one parallel chunk;
-// the fmap2 side goes to one buffer per chunk (chunks = torch.get_num_threads()), reduced in
-// chunk order: deterministic for a given thread count, no atomics. The adjoint of the 2x2
+// the fmap2 side goes to one buffer per chunk (chunks by problem size, corr::scatter_chunks),
+// reduced in chunk order: the same bits on any thread count, no atomics. The adjoint of the 2x2
 // average-pool chain then returns the pooled gradients to fmap2.
 #include <ATen/ATen.h>
 #include <ATen/Dispatch.h>
@@ -129,7 +129,7 @@ std::tuple<at::Tensor, at::Tensor> corr_block_backward_cpu(at::TensorList grads,
   std::vector<at::Tensor> pf2 = need_fmap1 ? corr::pooled_channels_last(fmap2.contiguous(), L)  // (B, h, w, C)
                                            : std::vector<at::Tensor>();
   at::Tensor gf1_cl = need_fmap1 ? at::zeros({B, HW1, C}, opts) : at::Tensor();
-  const int64_t chunks = need_fmap2 ? std::max<int64_t>(1, std::min<int64_t>(at::get_num_threads(), N)) : 1;
+  const int64_t chunks = need_fmap2 ? corr::scatter_chunks(N, total) : 1;
   at::Tensor buf = need_fmap2 ? at::zeros({chunks, total}, opts) : at::Tensor();
 
   AT_DISPATCH_FLOATING_TYPES(fmap1.scalar_type(), "corr_block_backward_cpu", [&] {

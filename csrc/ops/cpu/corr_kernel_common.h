@@ -14,6 +14,7 @@
 #include <ATen/ATen.h>
 #include <ATen/OpMathType.h>
 
+#include <algorithm>
 #include <cmath>
 #include <cstdint>
 #include <vector>
@@ -170,14 +171,16 @@ inline void lattice_range(int64_t origin, int64_t size, int64_t K1, int64_t& lo,
 namespace raft_msf {
 namespace corr {
 
-// fmap2 (B, C, H, W) average-pooled 2x2 (floor) l times, l = 0..num_levels-1.
+// fmap2 (B, C, H, W) average-pooled 2x2 (floor) l times, l = 0..num_levels-1. A map without
+// elements (B = 0 or C = 0) pools to an empty map of the pooled shape (at::avg_pool2d refuses C = 0).
 inline std::vector<at::Tensor> pooled_levels(const at::Tensor& fmap2, int64_t num_levels) {
   std::vector<at::Tensor> levels;
   levels.reserve(num_levels);
   at::Tensor cur = fmap2;
   levels.push_back(cur);
   for (int64_t l = 1; l < num_levels; ++l) {
-    cur = at::avg_pool2d(cur, {2, 2}, {2, 2});
+    cur = cur.numel() == 0 ? at::empty({cur.size(0), cur.size(1), cur.size(2) / 2, cur.size(3) / 2}, cur.options())
+                           : at::avg_pool2d(cur, {2, 2}, {2, 2});
     levels.push_back(cur);
   }
   return levels;
@@ -213,11 +216,23 @@ inline at::Tensor scaled_channels_last(const at::Tensor& fmap1, double scale) {
 }
 
 
+// Chunk count of a deterministic scatter over N query rows into `total`-element buffers: a
+// function of the problem size only, never of the thread count, so the reduction order (hence
+// every bit of the result) is the same on any number of threads. At least kRowsPerChunk rows
+// per chunk, at most kMaxChunks chunks, and at most kBufferBudget elements of buffers in all
+// (one chunk whatever its size).
+inline int64_t scatter_chunks(int64_t N, int64_t total) {
+  constexpr int64_t kRowsPerChunk = 128, kMaxChunks = 8, kBufferBudget = int64_t(1) << 24;
+  int64_t chunks = std::min<int64_t>(kMaxChunks, N / kRowsPerChunk);
+  chunks = std::min<int64_t>(chunks, kBufferBudget / std::max<int64_t>(1, total));
+  return std::max<int64_t>(1, chunks);
+}
+
 // Deterministic scatter over N query rows: `run(begin, end, buffer)` accumulates into the
 // buffer of its chunk (`chunks` contiguous ranges of rows, each with its own `total`-element
 // slice of `buffers`, zero-initialised by the caller); the slices are then summed into the
-// first in chunk order. Chunk boundaries depend only on N and `chunks`, so the result is
-// bitwise repeatable for a given chunk count.
+// first in chunk order. Chunk boundaries depend only on N and `chunks` (scatter_chunks), so
+// the result does not depend on the thread count or the scheduling.
 template <typename scalar_t, typename Run>
 inline void chunked_scatter(int64_t N, int64_t chunks, int64_t total, scalar_t* buffers, const Run& run) {
   at::parallel_for(0, chunks, 1, [&](int64_t cb, int64_t ce) {

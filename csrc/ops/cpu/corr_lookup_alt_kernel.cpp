@@ -4,7 +4,7 @@
 // is average-pooled and taken channels-last (B, h, w, C); a lookup computes the (K+1)^2
 // lattice dot products of its level and combines them bilinearly.
 // Backward: grad_fmap1 rows are owned by their query; grad_fmap2 is scattered into one
-// buffer per parallel chunk (as many chunks as threads), reduced in chunk order.
+// buffer per chunk (chunks by problem size, corr::scatter_chunks), reduced in chunk order.
 #include <ATen/ATen.h>
 #include <ATen/Dispatch.h>
 #include <ATen/OpMathType.h>
@@ -14,6 +14,7 @@
 #include <vector>
 
 #include "checks.h"
+#include "corr_checks.h"
 #include "corr_kernel_common.h"
 
 namespace raft_msf {
@@ -46,6 +47,47 @@ void check_alt_args(const at::Tensor& fmap1, const at::Tensor& fmap2, const at::
               "fmap2 is too small for num_levels = ", num_levels, ": its H2 x W2 = ", fmap2.size(2), " x ",
               fmap2.size(3), " must be at least ", int64_t(1) << (num_levels - 1), " x ",
               int64_t(1) << (num_levels - 1));
+}
+
+// The backward's operands: whichever feature maps are given must have the recorded sizes (the
+// kernel reads them with those sizes), and the sizes, coords and grad must agree with each other.
+void check_alt_backward_args(const at::Tensor& grad, const std::optional<at::Tensor>& fmap1,
+                             const std::optional<at::Tensor>& fmap2, const at::Tensor& coords,
+                             at::IntArrayRef fmap1_size, at::IntArrayRef fmap2_size, int64_t num_levels,
+                             int64_t radius) {
+  TORCH_CHECK(fmap1_size.size() == 4, "fmap1_size must have 4 entries (B, C, H1, W1), got ", fmap1_size.size());
+  TORCH_CHECK(fmap2_size.size() == 4, "fmap2_size must have 4 entries (B, C, H2, W2), got ", fmap2_size.size());
+  for (int d = 0; d < 4; ++d)
+    TORCH_CHECK(fmap1_size[d] >= 0 && fmap2_size[d] >= 0, "fmap1_size and fmap2_size must be non-negative, got ",
+                fmap1_size, " and ", fmap2_size);
+  TORCH_CHECK(fmap1_size[0] == fmap2_size[0] && fmap1_size[1] == fmap2_size[1],
+              "fmap1_size and fmap2_size must have the same batch size and channel count, got ", fmap1_size, " and ",
+              fmap2_size);
+  TORCH_CHECK(num_levels >= 1 && num_levels <= 16, "num_levels must be in [1, 16], got ", num_levels);
+  TORCH_CHECK(radius >= 0 && radius <= 64, "radius must be in [0, 64], got ", radius);
+  TORCH_CHECK((fmap2_size[2] >> (num_levels - 1)) >= 1 && (fmap2_size[3] >> (num_levels - 1)) >= 1,
+              "fmap2_size ", fmap2_size, " is too small for num_levels = ", num_levels);
+  RAFT_MSF_CHECK_DIM(coords, 4, "coords", "(B, 2, H1, W1)");
+  TORCH_CHECK(coords.size(0) == fmap1_size[0] && coords.size(1) == 2 && coords.size(2) == fmap1_size[2] &&
+                  coords.size(3) == fmap1_size[3],
+              "coords must have shape (B, 2, H1, W1) = (", fmap1_size[0], ", 2, ", fmap1_size[2], ", ", fmap1_size[3],
+              ") to match fmap1_size, got ", shape_str(coords));
+  RAFT_MSF_CHECK_FLOATING(coords, "coords");
+  RAFT_MSF_CHECK_CPU(coords, "coords");
+  RAFT_MSF_CHECK_SAME_DTYPE(grad, coords, "grad", "coords");
+  RAFT_MSF_CHECK_CPU(grad, "grad");
+  if (fmap1.has_value()) {
+    TORCH_CHECK(fmap1->sizes() == fmap1_size, "fmap1 must have shape fmap1_size = ", fmap1_size, ", got ",
+                shape_str(*fmap1));
+    RAFT_MSF_CHECK_SAME_DTYPE(*fmap1, coords, "fmap1", "coords");
+    RAFT_MSF_CHECK_CPU(*fmap1, "fmap1");
+  }
+  if (fmap2.has_value()) {
+    TORCH_CHECK(fmap2->sizes() == fmap2_size, "fmap2 must have shape fmap2_size = ", fmap2_size, ", got ",
+                shape_str(*fmap2));
+    RAFT_MSF_CHECK_SAME_DTYPE(*fmap2, coords, "fmap2", "coords");
+    RAFT_MSF_CHECK_CPU(*fmap2, "fmap2");
+  }
 }
 
 using corr::pooled_channels_last;
@@ -143,7 +185,7 @@ std::tuple<at::Tensor, std::vector<at::Tensor>, at::Tensor> window_backward_cl(
     total += B * hs.back() * ws.back() * C;
   }
   const int64_t N = B * HW1;
-  const int64_t chunks = need_pf2 ? std::max<int64_t>(1, std::min<int64_t>(at::get_num_threads(), N)) : 1;
+  const int64_t chunks = need_pf2 ? corr::scatter_chunks(N, total) : 1;
   at::Tensor buf = need_pf2 ? at::zeros({chunks, total}, opts) : at::Tensor();
   auto pooled_grads = [&]() {
     std::vector<at::Tensor> out;
@@ -225,15 +267,11 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> corr_lookup_alt_backward_cpu(
     const at::Tensor& grad_in, const std::optional<at::Tensor>& fmap1_opt, const std::optional<at::Tensor>& fmap2_opt,
     const at::Tensor& coords_in, at::IntArrayRef fmap1_size, at::IntArrayRef fmap2_size, int64_t num_levels,
     int64_t radius, double scale, bool need_fmap1, bool need_fmap2, bool need_coords) {
-  TORCH_CHECK(fmap1_size.size() == 4, "fmap1_size must have 4 entries (B, C, H1, W1), got ", fmap1_size.size());
-  TORCH_CHECK(fmap2_size.size() == 4, "fmap2_size must have 4 entries (B, C, H2, W2), got ", fmap2_size.size());
+  check_alt_backward_args(grad_in, fmap1_opt, fmap2_opt, coords_in, fmap1_size, fmap2_size, num_levels, radius);
   TORCH_CHECK(!(need_fmap1 || need_coords) || fmap2_opt.has_value(),
               "_corr_lookup_alt_backward: fmap2 is required for the fmap1 or coords gradient");
   TORCH_CHECK(!(need_fmap2 || need_coords) || fmap1_opt.has_value(),
               "_corr_lookup_alt_backward: fmap1 is required for the fmap2 or coords gradient");
-  if (fmap1_opt.has_value() && fmap2_opt.has_value())
-    check_alt_args(*fmap1_opt, *fmap2_opt, coords_in, num_levels, radius);
-  TORCH_CHECK(num_levels >= 1 && num_levels <= 16, "num_levels must be in [1, 16], got ", num_levels);
   const int64_t B = fmap1_size[0], C = fmap1_size[1], H1 = fmap1_size[2], W1 = fmap1_size[3];
   const int64_t H2 = fmap2_size[2], W2 = fmap2_size[3];
   const auto opts = grad_in.options();
@@ -257,32 +295,12 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> corr_lookup_alt_backward_cpu(
 
 // Fused CorrBlock lookup: forward from the pyramid (corr_lookup), backward on the cached
 // channels-last operands (window_backward_cl).
-void check_fused_args(at::TensorList pyramid, const at::Tensor& fmap1_cl, at::TensorList fmap2_cl, const at::Tensor& coords) {
-  RAFT_MSF_CHECK_DIM(coords, 4, "coords", "(B, 2, H1, W1)");
-  RAFT_MSF_CHECK_DIM(fmap1_cl, 3, "fmap1_cl", "(B, H1*W1, C)");
-  TORCH_CHECK(fmap1_cl.size(0) == coords.size(0) && fmap1_cl.size(1) == coords.size(2) * coords.size(3),
-              "fmap1_cl must have shape (B, H1*W1, C) with B, H1, W1 of coords ", shape_str(coords), ", got ",
-              shape_str(fmap1_cl));
-  TORCH_CHECK(fmap2_cl.size() == pyramid.size(), "fmap2_cl must hold one tensor per pyramid level (", pyramid.size(),
-              "), got ", fmap2_cl.size());
-  for (size_t l = 0; l < fmap2_cl.size(); ++l) {
-    const at::Tensor& t = fmap2_cl[l];
-    TORCH_CHECK(t.dim() == 4 && t.size(0) == fmap1_cl.size(0) && t.size(3) == fmap1_cl.size(2) &&
-                    t.size(1) == pyramid[l].size(1) && t.size(2) == pyramid[l].size(2),
-                "fmap2_cl[", l, "] must have shape (B, h_l, w_l, C) = (", fmap1_cl.size(0), ", ", pyramid[l].size(1),
-                ", ", pyramid[l].size(2), ", ", fmap1_cl.size(2), "), got ", shape_str(t));
-    RAFT_MSF_CHECK_SAME_DTYPE(t, coords, "fmap2_cl", "coords");
-  }
-  RAFT_MSF_CHECK_SAME_DTYPE(fmap1_cl, coords, "fmap1_cl", "coords");
-}
-
 std::tuple<at::Tensor, std::vector<at::Tensor>, at::Tensor> corr_lookup_fused_backward_cpu(
     const at::Tensor& grad, const at::Tensor& fmap1_cl, at::TensorList fmap2_cl, const at::Tensor& coords, int64_t radius,
     bool need_fmap1, bool need_fmap2, bool need_coords) {
-  RAFT_MSF_CHECK_DIM(fmap1_cl, 3, "fmap1_cl", "(B, H1*W1, C)");
-  RAFT_MSF_CHECK_DIM(coords, 4, "coords", "(B, 2, H1, W1)");
-  TORCH_CHECK(!fmap2_cl.empty(), "fmap2_cl must hold at least one level");
-  TORCH_CHECK(radius >= 0, "radius must be >= 0, got ", radius);
+  corr::check_fused_operands(fmap1_cl, fmap2_cl, coords, radius);
+  RAFT_MSF_CHECK_SAME_DTYPE(grad, coords, "grad", "coords");
+  RAFT_MSF_CHECK_CPU(grad, "grad");
   std::vector<at::Tensor> pf2(fmap2_cl.begin(), fmap2_cl.end());
   return window_backward_cl(grad, fmap1_cl, pf2, coords, fmap1_cl.size(2), radius, need_fmap1, need_fmap2, need_coords);
 }

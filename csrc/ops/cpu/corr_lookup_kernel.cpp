@@ -13,6 +13,7 @@
 #include <vector>
 
 #include "checks.h"
+#include "corr_checks.h"
 #include "corr_kernel_common.h"
 
 namespace raft_msf {
@@ -241,9 +242,8 @@ std::tuple<std::vector<at::Tensor>, at::Tensor> corr_lookup_backward_cpu(const a
 // The CorrBlock lookup: forward from the pyramid; fmap1/fmap2 are only there for autograd.
 at::Tensor corr_lookup_fused_cpu(at::TensorList pyramid, const at::Tensor& fmap1_cl, at::TensorList fmap2_cl,
                                  const at::Tensor& coords, int64_t radius) {
-  RAFT_MSF_CHECK_DIM(fmap1_cl, 3, "fmap1_cl", "(B, H1*W1, C)");
-  TORCH_CHECK(fmap2_cl.size() == pyramid.size(), "fmap2_cl must hold one tensor per pyramid level (", pyramid.size(),
-              "), got ", fmap2_cl.size());
+  check_lookup_args(pyramid, coords, radius);
+  corr::check_fused_operands(fmap1_cl, fmap2_cl, coords, radius, &pyramid);  // what its backward reads
   return corr_lookup_cpu(pyramid, coords, radius);
 }
 

@@ -111,6 +111,42 @@ std::vector<at::Tensor> corr_pyramid_cpu(const at::Tensor& fmap1, const at::Tens
   return out;
 }
 
+// Sizes that agree (B, C shared; fmap2 large enough for the levels), given maps of the recorded
+// sizes, and one floating dtype on the CPU for every given tensor.
+void check_pyramid_backward_args(const c10::List<std::optional<at::Tensor>>& grads,
+                                 const std::optional<at::Tensor>& fmap1, const std::optional<at::Tensor>& fmap2,
+                                 at::IntArrayRef fmap1_size, at::IntArrayRef fmap2_size, const at::TensorOptions& opts) {
+  const int64_t num_levels = static_cast<int64_t>(grads.size());
+  TORCH_CHECK(num_levels <= 16, "grads must hold at most 16 levels, got ", num_levels);
+  for (int d = 0; d < 4; ++d)
+    TORCH_CHECK(fmap1_size[d] >= 0 && fmap2_size[d] >= 0, "fmap1_size and fmap2_size must be non-negative, got ",
+                fmap1_size, " and ", fmap2_size);
+  TORCH_CHECK(fmap1_size[0] == fmap2_size[0] && fmap1_size[1] == fmap2_size[1],
+              "fmap1_size and fmap2_size must have the same batch size and channel count, got ", fmap1_size, " and ",
+              fmap2_size);
+  TORCH_CHECK((fmap2_size[2] >> (num_levels - 1)) >= 1 && (fmap2_size[3] >> (num_levels - 1)) >= 1,
+              "fmap2_size ", fmap2_size, " is too small for ", num_levels, " levels");
+  TORCH_CHECK(opts.dtype() == at::kFloat || opts.dtype() == at::kDouble,
+              "the gradients and feature maps must be float32 or float64, got ", opts.dtype());
+  TORCH_CHECK(opts.device().is_cpu(), "the gradients and feature maps must be CPU tensors, got device ", opts.device());
+  for (size_t l = 0; l < grads.size(); ++l) {
+    const std::optional<at::Tensor> g = grads.get(l);
+    if (!g.has_value() || !g->defined()) continue;
+    TORCH_CHECK(g->dtype() == opts.dtype(), "grads[", l, "] must have dtype ", opts.dtype(), ", got ", g->dtype());
+    TORCH_CHECK(g->device().is_cpu(), "grads[", l, "] must be a CPU tensor, got device ", g->device());
+  }
+  const std::optional<at::Tensor>* maps[2] = {&fmap1, &fmap2};
+  const at::IntArrayRef sizes[2] = {fmap1_size, fmap2_size};
+  for (int k = 0; k < 2; ++k) {
+    if (!maps[k]->has_value()) continue;
+    const at::Tensor& t = **maps[k];
+    const char* name = k == 0 ? "fmap1" : "fmap2";
+    TORCH_CHECK(t.sizes() == sizes[k], name, " must have shape ", name, "_size = ", sizes[k], ", got ", shape_str(t));
+    TORCH_CHECK(t.dtype() == opts.dtype(), name, " must have dtype ", opts.dtype(), ", got ", t.dtype());
+    TORCH_CHECK(t.device().is_cpu(), name, " must be a CPU tensor, got device ", t.device());
+  }
+}
+
 std::tuple<at::Tensor, at::Tensor> corr_pyramid_backward_cpu(const c10::List<std::optional<at::Tensor>>& grads,
                                                              const std::optional<at::Tensor>& fmap1,
                                                              const std::optional<at::Tensor>& fmap2,
@@ -131,6 +167,7 @@ std::tuple<at::Tensor, at::Tensor> corr_pyramid_backward_cpu(const c10::List<std
   if (!opts && fmap1.has_value()) opts = fmap1->options();
   if (!opts && fmap2.has_value()) opts = fmap2->options();
   TORCH_CHECK(opts.has_value(), "_corr_pyramid_backward needs a gradient or a feature map to know the dtype");
+  check_pyramid_backward_args(grads, fmap1, fmap2, fmap1_size, fmap2_size, *opts);
   const int64_t B = fmap1_size[0], C = fmap1_size[1], H1 = fmap1_size[2], W1 = fmap1_size[3];
   const int64_t H2 = fmap2_size[2], W2 = fmap2_size[3];
   at::Tensor grad1 = at::zeros(fmap1_size, *opts);

@@ -41,16 +41,19 @@ void splat_forward_impl(const at::Tensor& flow, const at::Tensor* values, at::Te
   const int64_t batch = flow.size(0), height = flow.size(2), width = flow.size(3), channels = out.size(1);
   const int64_t hw = height * width;
   const scalar_t* f_ptr = flow.const_data_ptr<scalar_t>();
-  const scalar_t* v_ptr = values ? values->const_data_ptr<scalar_t>() : nullptr;
+  // Whether values were given decides the ones branch, never a data pointer: an empty (C = 0)
+  // tensor has a null one too.
+  const bool has_values = values != nullptr;
+  const scalar_t* v_ptr = has_values ? values->const_data_ptr<scalar_t>() : nullptr;
   const scalar_t one = scalar_t(1);
   auto rows = [&](int64_t b, int64_t r0, int64_t r1, T* target) {
-    warp::RowTaps<T> taps(height, width, v_ptr ? width : 0);
+    warp::RowTaps<T> taps(height, width, has_values ? width : 0);
     for (int64_t v = r0; v < r1; ++v) {
       const scalar_t* fx = f_ptr + b * 2 * hw + v * width;
       const scalar_t* fy = fx + hw;
-      const scalar_t* val = v_ptr ? v_ptr + b * channels * hw + v * width : nullptr;
+      const scalar_t* val = has_values ? v_ptr + b * channels * hw + v * width : nullptr;
       const T vt = static_cast<T>(v);
-      if (!val) {  // ones (the occlusion masks): one plane, scattered point by point
+      if (!has_values) {  // ones (the occlusion masks): one plane, scattered point by point
         for (int64_t u = 0; u < width; ++u) {
           const T x = static_cast<T>(static_cast<scalar_t>(static_cast<T>(u) + static_cast<T>(fx[u])));
           const T y = static_cast<T>(static_cast<scalar_t>(vt + static_cast<T>(fy[u])));
@@ -111,15 +114,17 @@ void splat_backward_impl(const at::Tensor& grad, const at::Tensor& flow, const a
   const int64_t hw = height * width;
   const scalar_t* g_ptr = grad.const_data_ptr<scalar_t>();
   const scalar_t* f_ptr = flow.const_data_ptr<scalar_t>();
-  const scalar_t* v_ptr = values ? values->const_data_ptr<scalar_t>() : nullptr;
+  // Presence is decided by the tensor pointers, not by data pointers (null for empty tensors).
+  const bool has_values = values != nullptr;
+  const scalar_t* v_ptr = has_values ? values->const_data_ptr<scalar_t>() : nullptr;
   scalar_t* gf_ptr = grad_flow ? grad_flow->mutable_data_ptr<scalar_t>() : nullptr;
   scalar_t* gv_ptr = grad_values ? grad_values->mutable_data_ptr<scalar_t>() : nullptr;
   const scalar_t one = scalar_t(1);
   at::parallel_for(0, batch * height, warp::row_grain(width), [&](int64_t begin, int64_t end) {
     warp::RowTaps<T> taps(height, width, width);
-    std::vector<T> acc(static_cast<size_t>(gf_ptr ? 2 * width : 0));
+    std::vector<T> acc(static_cast<size_t>(grad_flow ? 2 * width : 0));
     T* ax = acc.data();
-    T* ay = ax + (gf_ptr ? width : 0);
+    T* ay = ax + (grad_flow ? width : 0);
     for (int64_t row = begin; row < end; ++row) {
       const int64_t b = row / height;
       const int64_t v = row % height;
@@ -133,12 +138,12 @@ void splat_backward_impl(const at::Tensor& grad, const at::Tensor& flow, const a
         taps.set(u, x, y);
       }
       const int64_t p = v * width;
-      if (gv_ptr) {  // grad_values = bilinear sample of grad_out at the target point
+      if (grad_values) {  // grad_values = bilinear sample of grad_out at the target point
         for (int64_t c = 0; c < channels; ++c) taps.sample(g + c * hw, gv_ptr + b * channels * hw + c * hw + p);
       }
-      if (gf_ptr) {  // d/d(target point) of sum_c values[c] * sample(grad_out[c])
+      if (grad_flow) {  // d/d(target point) of sum_c values[c] * sample(grad_out[c])
         std::fill(acc.begin(), acc.end(), T(0));
-        if (v_ptr) {
+        if (has_values) {
           for (int64_t c = 0; c < channels; ++c)
             taps.accumulate_coords_grad(g + c * hw, v_ptr + b * channels * hw + c * hw + p, ax, ay);
         } else {

@@ -373,9 +373,9 @@ inline void project_pixel_backward(T gx, T gy, T u, T v, T width, const Camera<T
   gs1 = k[1] * gqx + k[4] * gqy + k[7] * gqz;
   gs2 = k[2] * gqx + k[5] * gqy + k[8] * gqz;
   const T gz = gqx * u + gqy * v + gqz;
-  const T graw = p.depth_active ? gz : T(0);
-  // torch's division backward: d(a / b)/db = -(a / b) / b, with a / b = raw
-  gd = -graw * (p.raw / p.denom) * width;
+  // torch's division backward: d(a / b)/db = -(a / b) / b, with a / b = raw. Exactly zero where
+  // the depth clamp is active (or raw is NaN): there raw / denom may be Inf or NaN (denom = 0).
+  gd = p.depth_active ? -gz * (p.raw / p.denom) * width : T(0);
 }
 
 // Row grain for parallel_for over rows of `width` pixels (~4k pixels per task).
@@ -394,6 +394,17 @@ inline void tap_row_span(T y, int64_t height, int64_t& lo, int64_t& hi) {
   hi = std::max(hi, std::min<int64_t>(height - 1, y0 + 2));
 }
 
+// Row splits per batch element of deterministic_scatter, from the problem size alone: about
+// kTargetChunks chunks in all (so a few threads share the work of a small batch), at least
+// kMinRows source rows per chunk, and at most kScratchBudget elements of scratch planes.
+inline int64_t scatter_splits(int64_t batch, int64_t rows, int64_t plane) {
+  constexpr int64_t kTargetChunks = 8, kMinRows = 8, kScratchBudget = int64_t(1) << 26;
+  int64_t splits = (kTargetChunks + batch - 1) / std::max<int64_t>(1, batch);
+  splits = std::min<int64_t>(splits, std::max<int64_t>(1, rows / kMinRows));
+  splits = std::min<int64_t>(splits, kScratchBudget / std::max<int64_t>(1, batch * plane) + 1);
+  return std::max<int64_t>(1, splits);
+}
+
 // Deterministic scatter into out (batch, channels, map_rows, row_len), plane = channels * map_rows *
 // row_len target elements per batch element.
 //
@@ -401,9 +412,9 @@ inline void tap_row_span(T y, int64_t height, int64_t& lo, int64_t& hi) {
 // contributions of those rows of batch b into `target` (one batch plane, zeroed beforehand).
 // Work is cut into chunks (b, s), s < splits, each accumulating sequentially into its own plane:
 // out itself for s = 0, a scratch plane otherwise; the scratch planes are then added to out in
-// the order s = 1, 2, ... So the result depends only on `splits`, which depends only on the
-// thread count (1 when batch >= threads): bit-for-bit repeatable for a given thread count, and
-// independent of scheduling. Scratch memory is (splits - 1) * batch * plane elements, capped;
+// the order s = 1, 2, ... So the result depends only on `splits`, a function of the problem size
+// alone (scatter_splits; never of the thread count): the same bits on any thread count and any
+// scheduling. Scratch memory is (splits - 1) * batch * plane elements, capped;
 // bounds(b, row_begin, row_end, lo, hi) gives (conservatively) the map rows [lo, hi] that a chunk
 // can touch, and only those rows of its scratch plane are zeroed and added (the rest of the
 // scratch is never written, nor even paged in).
@@ -412,11 +423,7 @@ void deterministic_scatter(T* out, int64_t batch, int64_t rows, int64_t channels
                            const Body& body, const Bounds& bounds) {
   const int64_t plane = channels * map_rows * row_len;
   if (batch == 0 || plane == 0) return;
-  const int64_t threads = at::in_parallel_region() ? 1 : std::max<int64_t>(1, at::get_num_threads());
-  int64_t splits = batch >= threads ? 1 : (threads + batch - 1) / batch;
-  splits = std::min<int64_t>(splits, std::max<int64_t>(1, rows));
-  constexpr int64_t kScratchBudget = int64_t(1) << 26;  // elements of scratch at most
-  splits = std::min<int64_t>(splits, std::max<int64_t>(1, kScratchBudget / std::max<int64_t>(1, batch * plane) + 1));
+  const int64_t splits = scatter_splits(batch, rows, plane);
   std::unique_ptr<T[]> scratch;
   if (splits > 1) scratch.reset(new T[static_cast<size_t>((splits - 1) * batch * plane)]);
   T* scratch_ptr = scratch.get();
