@@ -341,8 +341,14 @@ def _update(acc: SceneFlowMetricAccumulator, pred: Mapping[str, np.ndarray], sam
         pred["disp1"], pred["disp2"], pred["flow"],
         gt["disp_occ_0"], gv["disp_occ_0"], gt["disp_occ_1"], gv["disp_occ_1"], gt["flow_occ"], gv["flow_occ"],
         noc_disp1_valid=gv.get("disp_noc_0"), noc_disp2_valid=gv.get("disp_noc_1"), noc_flow_valid=gv.get("flow_noc"),
-        obj_map=sample.obj_map, fx=float(sample.K[0, 0]),
+        obj_map=sample.obj_map, fx=_focal_length(sample),
     )
+
+
+def _focal_length(sample) -> Optional[float]:
+    """f_x of the sample, or None when its intrinsics are unknown (NaN K): then no depth metrics."""
+    fx = float(sample.K[0, 0])
+    return fx if math.isfinite(fx) else None
 
 
 def _score_loop(
@@ -506,6 +512,25 @@ def evaluate_constant_baseline(
 PREDICTION_FOLDERS = ("disp_0", "disp_1", "flow")
 
 
+def _predictions_dataset(gt_root: PathLike, indices: Optional[Sequence[int]]):
+    """The KITTI 2015 training ground truth for scoring result files. D1, D2, Fl and SF need no
+    intrinsics, so a frame with neither a ``calib_cam_to_cam/<frame>.txt`` nor a known KITTI image
+    width gets a NaN K (no depth metrics) instead of an error; a malformed calibration file still
+    raises."""
+    from ..data.kitti2015 import Kitti2015Dataset, Kitti2015Error
+
+    class _ScoringDataset(Kitti2015Dataset):
+        def intrinsics_for(self, name: str, width: int) -> np.ndarray:
+            if (self.dir / "calib_cam_to_cam" / f"{name}.txt").is_file():
+                return super().intrinsics_for(name, width)
+            try:
+                return super().intrinsics_for(name, width)
+            except Kitti2015Error:
+                return np.full((3, 3), np.nan)
+
+    return _ScoringDataset(gt_root, "training", indices)
+
+
 def evaluate_predictions(
     pred_dir: PathLike,
     gt_root: PathLike,
@@ -527,11 +552,10 @@ def evaluate_predictions(
     pixels marked invalid (disparity 0, flow valid bit 0) are scored as they decode (0) -- the
     official devkit would interpolate them; the count is reported as ``invalid_prediction_pixels``.
     """
-    from ..data.kitti2015 import Kitti2015Dataset
     from ..data.kitti_png import read_disparity_png, read_flow_png
 
     pred_dir = Path(pred_dir)
-    dataset = Kitti2015Dataset(gt_root, "training", indices)
+    dataset = _predictions_dataset(gt_root, indices)
     missing = [
         str(pred_dir / folder / f"{name}_10.png")
         for folder in PREDICTION_FOLDERS
@@ -547,8 +571,11 @@ def evaluate_predictions(
             f"\n  {shown}{more}"
         )
     invalid = {"count": 0}
+    no_intrinsics: List[str] = []
 
     def read(sample) -> Dict[str, np.ndarray]:
+        if _focal_length(sample) is None:
+            no_intrinsics.append(sample.name)
         d1, v1 = read_disparity_png(pred_dir / "disp_0" / f"{sample.name}_10.png")
         d2, v2 = read_disparity_png(pred_dir / "disp_1" / f"{sample.name}_10.png")
         fl, vf = read_flow_png(pred_dir / "flow" / f"{sample.name}_10.png")
@@ -572,6 +599,13 @@ def evaluate_predictions(
             "(the official devkit interpolates them)",
             stacklevel=2,
         )
+    if no_intrinsics:
+        warnings.warn(
+            f"depth metrics skipped for {len(no_intrinsics)} of {len(dataset)} frames (e.g. {no_intrinsics[0]}): no "
+            f"calib_cam_to_cam/<frame>.txt under {dataset.dir} and no KITTI 2015 intrinsics for their image width; "
+            "D1, D2, Fl and SF need none",
+            stacklevel=2,
+        )
     results = {
         "dataset": "kitti2015",
         "title": f"KITTI 2015 predictions {pred_dir}",
@@ -579,6 +613,7 @@ def evaluate_predictions(
         "predictions": str(pred_dir),
         "num_images": len(dataset),
         "invalid_prediction_pixels": invalid["count"],
+        "frames_without_intrinsics": no_intrinsics,
         "metrics": metrics,
         "seconds": time.perf_counter() - start,
         "outputs": {"json": json_path, "per_image_csv": per_image_csv, "error_maps": maps},

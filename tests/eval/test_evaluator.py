@@ -293,3 +293,38 @@ def test_eigen_depth_from_velodyne(tmp_path):
     with pytest.raises(FileNotFoundError, match="no Eigen ground truth"):
         evaluate_eigen(ConstantSceneFlowModel(0.25), tmp_path, [f"{date}/{drive}/image_02/data/0000000000.png"],
                        size=None, progress=False, gt="npy")
+
+
+def test_predictions_without_calibration_score_outliers_and_skip_only_depth(tmp_path, capsys):
+    from raft_msf.cli import main
+
+    from .conftest import make_kitti_tree
+
+    root = tmp_path / "kitti"
+    make_kitti_tree(root, calib=False)  # 24 px wide: no calib file and no KITTI 2015 intrinsics for the width
+    pred = tmp_path / "pred"
+    _copy_gt_as_predictions(root / "training", pred)
+    with pytest.warns(UserWarning, match=r"depth metrics skipped for 2 of 2 frames .*D1, D2, Fl and SF need none"):
+        res = evaluate_predictions(pred, root, progress=False, json_path=tmp_path / "p.json")
+    m = res["metrics"]
+    for k in ("D1-all", "D2-all", "Fl-all", "SF-all", "SF-noc-fg", "Fl-EPE"):
+        assert m[k] == 0.0, k
+    assert not any(k in m for k in ("abs_rel", "sq_rel", "rmse", "a1"))
+    assert res["frames_without_intrinsics"] == ["000000", "000001"]
+    assert json.loads((tmp_path / "p.json").read_text())["metrics"]["SF-all"] == 0.0
+    # the command line scores them too (exit code 0, the outlier table printed)
+    with pytest.warns(UserWarning, match="depth metrics skipped"):
+        assert main(["eval", "--predictions", str(pred), "--root", str(root)]) == 0
+    assert "SF" in capsys.readouterr().out
+
+
+def test_malformed_calibration_is_still_an_error_when_scoring_predictions(tmp_path):
+    from .conftest import make_kitti_tree
+
+    root = tmp_path / "kitti"
+    make_kitti_tree(root, calib=True)
+    (root / "training" / "calib_cam_to_cam" / "000000.txt").write_text("P_rect_02: 1 2 3\n")
+    pred = tmp_path / "pred"
+    _copy_gt_as_predictions(root / "training", pred)
+    with pytest.raises(ValueError, match="malformed calibration file"):
+        evaluate_predictions(pred, root, progress=False)
