@@ -38,6 +38,12 @@ if(RAFT_MSF_NATIVE)
   target_compile_options(_C PRIVATE -march=native)
 endif()
 
+option(RAFT_MSF_SANITIZE "Build with AddressSanitizer (for the tests only; see README, Tests)" OFF)
+if(RAFT_MSF_SANITIZE)
+  target_compile_options(_C PRIVATE -fsanitize=address -fno-omit-frame-pointer -g)
+  target_link_options(_C PRIVATE -fsanitize=address)
+endif()
+
 file(WRITE "${CMAKE_CURRENT_BINARY_DIR}/_C_torch_version.txt" "${TORCH_VERSION_STRING}\n")
 install(TARGETS _C LIBRARY DESTINATION raft_msf)
 install(FILES "${CMAKE_CURRENT_BINARY_DIR}/_C_torch_version.txt" DESTINATION raft_msf)

@@ -252,6 +252,7 @@ torch.library.register_autograd("raft_msf::project_scene_flow", _project_backwar
 
 def _sample_setup_context(ctx, inputs, output):
     image, coords = inputs
+    ctx.mark_non_differentiable(output[1])  # the mask
     ctx.image_size = tuple(image.shape[2:])
     ctx.image_grad, ctx.coords_grad = bool(ctx.needs_input_grad[0]), bool(ctx.needs_input_grad[1])
     if ctx.coords_grad:
@@ -275,6 +276,7 @@ torch.library.register_autograd("raft_msf::bilinear_sample", _sample_backward, s
 
 def _warp_setup_context(ctx, inputs, output):
     image, disp, sf, K, baseline, min_depth, max_depth = inputs
+    ctx.mark_non_differentiable(output[1])  # the mask
     ctx.depth_args = (baseline, min_depth, max_depth)
     ctx.image_size = tuple(image.shape[2:])
     ctx.image_grad = bool(ctx.needs_input_grad[0])

@@ -57,3 +57,25 @@ def test_benchmark_quick_runs(tmp_path):
     )
     assert res.returncode == 0, res.stdout + res.stderr
     assert (tmp_path / "r.json").is_file()
+
+
+def test_wheel_metadata_pins_the_torch_the_kernels_were_built_against():
+    """pip install . must not resolve another torch than the build's (issue: a CUDA torch 2.14 for a
+    2.13+cpu build); the metadata provider pins the build environment's torch exactly."""
+    import importlib.metadata as md
+    import importlib.util
+
+    root = Path(__file__).resolve().parents[2]
+    spec = importlib.util.spec_from_file_location("torch_pin", root / "build_support" / "torch_pin.py")
+    torch_pin = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(torch_pin)
+    deps = torch_pin.dynamic_metadata("dependencies", {"requires": ["numpy"]})
+    assert deps == ["numpy", f"torch=={torch.__version__}"]
+    with pytest.raises(RuntimeError, match="provides 'dependencies' only"):
+        torch_pin.dynamic_metadata("version", {})
+    # this (editable, --no-build-isolation) install was built against the running torch and says so
+    stamp = Path(importlib.util.find_spec("raft_msf._C").origin).with_name("_C_torch_version.txt")
+    pins = [r for r in md.requires("raft_msf") if r.replace(" ", "").startswith("torch")]
+    assert pins == [f"torch=={torch.__version__}"]
+    if stamp.is_file():
+        assert stamp.read_text().strip() == torch.__version__

@@ -114,6 +114,71 @@ def test_resume_after_sigkill(synthetic_root, tmp_path):
     assert max(steps) == target and set(range(k + 1, target + 1)) <= set(steps)
 
 
+# A child training process that SIGKILLs itself at one chosen moment: inside the torch.save of a
+# checkpoint (a partial temporary file on disk), between a checkpoint's rename and its "latest"
+# pointer, or in the middle of an optimizer step. Only this test's child is patched.
+_KILLING_CHILD = r"""
+import os, signal, sys
+import torch
+from raft_msf.train import checkpoint as ck
+where, at = sys.argv[1], int(sys.argv[2])
+def die():
+    os.kill(os.getpid(), signal.SIGKILL)
+if where == "torch.save":
+    real_save = torch.save
+    def save(obj, f, *a, **k):
+        if isinstance(obj, dict) and obj.get("step") == at:
+            with open(f, "wb") as h:
+                h.write(b"PK\x03\x04 torn")
+                h.flush()
+            die()
+        return real_save(obj, f, *a, **k)
+    ck.torch.save = save
+elif where == "latest":
+    real_write = ck.atomic_write_text
+    def write(path, text, *a, **k):
+        if text.strip() == ck.checkpoint_name(at):
+            die()
+        return real_write(path, text, *a, **k)
+    ck.atomic_write_text = write
+elif where == "step":
+    real_step = torch.optim.Adam.step
+    calls = {"n": 0}
+    def step(self, *a, **k):
+        calls["n"] += 1
+        if calls["n"] == at:
+            die()
+        return real_step(self, *a, **k)
+    torch.optim.Adam.step = step
+from raft_msf.train.__main__ import main
+sys.exit(main(sys.argv[3:]))
+"""
+
+
+@pytest.mark.slow
+def test_sigkill_at_any_moment_then_resume_is_bit_exact(synthetic_root, tmp_path, num_threads):
+    """kill -9 during a step, during a checkpoint write, or between a checkpoint and its pointer, then
+    --resume: the final weights are those of the uninterrupted run, bit for bit (issue 10, item 13)."""
+    common = dict(total_steps=8, checkpoint_every=2, keep_checkpoints=2, optim__milestones="[4]", num_threads=2)
+    full = train(load_train_config(None, tiny_overrides(synthetic_root, tmp_path / "full", **common)))
+    expected = _params(full.last_checkpoint)
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    for where, at in (("torch.save", 4), ("latest", 4), ("step", 5), ("torch.save", 6)):
+        out = tmp_path / f"killed_{where}_{at}"
+        ov = tiny_overrides(synthetic_root, out, **common)
+        child = subprocess.run([sys.executable, "-c", _KILLING_CHILD, where, str(at), *ov], cwd=REPO, env=env,
+                               capture_output=True, text=True, timeout=300)
+        assert child.returncode == -signal.SIGKILL, child.stdout + child.stderr
+        resumed = _run_cli([*ov, "--resume"])
+        text, _ = resumed.communicate(timeout=300)
+        assert resumed.returncode == 0, text
+        steps = [load_checkpoint(p)["step"] for p in list_checkpoints(out / "checkpoints")]
+        assert max(steps) == 8, (where, at, steps)
+        got = _params(out / "checkpoints")
+        for k in expected:
+            assert torch.equal(got[k], expected[k]), (where, at, k)
+
+
 def test_validation_and_tensorboard_fallback(synthetic_root, tmp_path, monkeypatch):
     import builtins
 

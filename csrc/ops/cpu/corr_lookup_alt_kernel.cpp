@@ -302,7 +302,11 @@ std::tuple<at::Tensor, std::vector<at::Tensor>, at::Tensor> corr_lookup_fused_ba
   RAFT_MSF_CHECK_SAME_DTYPE(grad, coords, "grad", "coords");
   RAFT_MSF_CHECK_CPU(grad, "grad");
   std::vector<at::Tensor> pf2(fmap2_cl.begin(), fmap2_cl.end());
-  return window_backward_cl(grad, fmap1_cl, pf2, coords, fmap1_cl.size(2), radius, need_fmap1, need_fmap2, need_coords);
+  auto [gf1, gpf2, gc] =
+      window_backward_cl(grad, fmap1_cl, pf2, coords, fmap1_cl.size(2), radius, need_fmap1, need_fmap2, need_coords);
+  // The level gradients are slices of one buffer; an op's outputs must not alias each other.
+  for (auto& t : gpf2) t = t.clone();
+  return {gf1, gpf2, gc};
 }
 
 }  // namespace

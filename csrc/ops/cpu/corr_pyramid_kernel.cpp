@@ -1,17 +1,18 @@
 // CPU kernels of corr_pyramid and _corr_pyramid_backward (contracts: ../corr_ops.h).
 //
-// Forward: blocks of query rows in parallel; per block one single-threaded GEMM (MKL, scale as
-// alpha) writes level 0 in place and the block is pooled into all coarser levels right away,
-// while it is still in cache.
-// Backward: by linearity level l = scale * fmap1^T pool_l(fmap2), so each level's gradient
-// goes through one GEMM of its own size; no level-0-sized gradient is ever formed.
+// Forward: level 0 by one GEMM per batch element, then the rows pooled into the coarser levels
+// in parallel.
+// Backward: by linearity level l = scale * fmap1^T pool_l(fmap2), so each level's gradient is
+// formed from its own level only; no level-0-sized gradient is ever formed.
+// The backward uses no BLAS: batched and in-parallel-region GEMMs change bits with the thread
+// count (measured with MKL), and no bit of these ops may.
 #include <ATen/ATen.h>
 #include <ATen/Dispatch.h>
 #include <ATen/OpMathType.h>
 #include <ATen/Parallel.h>
-#include <ATen/ThreadLocalState.h>
 #include <torch/library.h>
 
+#include <algorithm>
 
 #include "corr_kernel_common.h"
 #include "checks.h"
@@ -76,38 +77,26 @@ std::vector<at::Tensor> corr_pyramid_cpu(const at::Tensor& fmap1, const at::Tens
     out.push_back(at::empty({N, hs.back(), ws.back()}, fmap1.options()));
   }
   if (N == 0) return out;
-  // level 0 = scale * fmap1^T fmap2, one GEMM per block of query rows written straight into
-  // its final buffer (scale folded in as alpha, fmap1 read through a transposed view: no copy),
-  // each block pooled into all coarser levels right away, while it is still in cache. Blocks
-  // run in parallel, one single-threaded GEMM each (MKL runs sequentially inside a parallel
-  // region).
-  // Level-0 block = alpha * A F2 with A[r][c] = fmap1[b, c, r0 + r];
-  // A is a transposed view of fmap1 (no copy). The worker threads run the caller's
-  // thread-local state (dispatch keys, grad and inference mode) for their at::addmm_out.
-  at::Tensor f1 = fmap1.reshape({B, C, H1 * W1});
-  at::Tensor f2 = fmap2.reshape({B, C, H2 * W2});
-  const at::ThreadLocalState tls;
+  // Level 0 = scale * fmap1^T fmap2: one GEMM per batch element, called from this thread (a
+  // transposed view of fmap1, no copy). The BLAS splits the output among its threads, never a
+  // sum (so the bits do not depend on the thread count: tests/ops/test_regressions.py); a GEMM
+  // called inside a parallel region takes another code path, with other bits. Then the rows are
+  // pooled into all coarser levels in parallel.
   const int64_t HW1 = H1 * W1, HW2 = H2 * W2;
-  // Blocks of ~4 MiB of level 0 (64..256 rows): measured at the KITTI grid (1 thread, CPU
-  // time) 17-row blocks cost +50 % over the plain GEMM, 128-512 rows +5..10 %.
-  const int64_t rows = std::min<int64_t>(
-      HW1, std::max<int64_t>(64, std::min<int64_t>(256, (int64_t(4) << 20) /
-                                                             std::max<int64_t>(1, HW2 * (int64_t)fmap1.element_size()))));
-  const int64_t per_b = (HW1 + rows - 1) / rows;
-  AT_DISPATCH_FLOATING_TYPES(fmap1.scalar_type(), "corr_pyramid_cpu", [&] {
-    std::vector<scalar_t*> ptrs;
-    for (auto& t : out) ptrs.push_back(t.mutable_data_ptr<scalar_t>());
-    at::parallel_for(0, B * per_b, 1, [&](int64_t kb, int64_t ke) {
-      at::ThreadLocalStateGuard guard(tls);
-      for (int64_t k = kb; k < ke; ++k) {
-        const int64_t b = k / per_b, r0 = (k - b * per_b) * rows, r1 = std::min(HW1, r0 + rows);
-        at::Tensor dst = out[0].view({B, HW1, HW2}).select(0, b).narrow(0, r0, r1 - r0);
-        at::Tensor a = f1.select(0, b).narrow(1, r0, r1 - r0).t();
-        at::addmm_out(dst, dst, a, f2.select(0, b), /*beta=*/0, /*alpha=*/scale);
-        if (num_levels > 1) pool_rows<scalar_t>(ptrs, hs, ws, b * HW1 + r0, b * HW1 + r1);
-      }
+  const at::Tensor f1 = fmap1.reshape({B, C, HW1});
+  const at::Tensor f2 = fmap2.reshape({B, C, HW2});
+  at::Tensor level0 = out[0].view({B, HW1, HW2});
+  for (int64_t b = 0; b < B; ++b) {
+    at::Tensor dst = level0.select(0, b);
+    at::addmm_out(dst, dst, f1.select(0, b).t(), f2.select(0, b), /*beta=*/0, /*alpha=*/scale);
+  }
+  if (num_levels > 1) {
+    AT_DISPATCH_FLOATING_TYPES(fmap1.scalar_type(), "corr_pyramid_cpu", [&] {
+      std::vector<scalar_t*> ptrs;
+      for (auto& t : out) ptrs.push_back(t.mutable_data_ptr<scalar_t>());
+      at::parallel_for(0, N, 64, [&](int64_t nb, int64_t ne) { pool_rows<scalar_t>(ptrs, hs, ws, nb, ne); });
     });
-  });
+  }
   return out;
 }
 
@@ -173,28 +162,74 @@ std::tuple<at::Tensor, at::Tensor> corr_pyramid_backward_cpu(const c10::List<std
   at::Tensor grad1 = at::zeros(fmap1_size, *opts);
   at::Tensor grad2 = at::zeros(fmap2_size, *opts);
   if (B * C * H1 * W1 == 0 || B * C * H2 * W2 == 0) return {grad1, grad2};
+  // Channels-last operands: pooled fmap2 levels (B, h, w, C) for grad_fmap1, fmap1 (B, HW1, C)
+  // for grad_fmap2. Both gradients are owned sums in a fixed order (query rows own their
+  // grad_fmap1 row, target cells of a tile their grad_fmap2 rows; levels, then targets or query
+  // rows ascending), so their bits do not depend on the thread count. Zero coefficients (all but
+  // the lookup windows of a corr_lookup gradient) are skipped.
+  const int64_t HW1 = H1 * W1;
   std::vector<at::Tensor> pooled;
-  if (fmap2.has_value()) pooled = corr::pooled_levels(fmap2->contiguous(), num_levels);
+  if (fmap2.has_value()) pooled = corr::pooled_channels_last(fmap2->contiguous(), num_levels);
   at::Tensor f1;
-  if (fmap1.has_value()) f1 = fmap1->reshape({B, C, H1 * W1});
-  at::Tensor grad1_flat = grad1.view({B, C, H1 * W1});
+  if (fmap1.has_value()) f1 = fmap1->reshape({B, C, HW1}).transpose(1, 2).contiguous();
+  at::Tensor gf1 = at::zeros({B, HW1, C}, *opts);
+  std::vector<at::Tensor> glevels;
   for (int64_t l = 0; l < num_levels; ++l) {
     const std::optional<at::Tensor> g_opt = grads.get(l);
-    if (!g_opt.has_value() || !g_opt->defined()) continue;
+    if (!g_opt.has_value() || !g_opt->defined()) {
+      glevels.emplace_back();
+      continue;
+    }
     const int64_t h = H2 >> l, w = W2 >> l;
-    TORCH_CHECK(g_opt->numel() == B * H1 * W1 * h * w, "grads[", l, "] must have ", B * H1 * W1 * h * w,
-                " elements (level shape (", B * H1 * W1, ", ", h, ", ", w, ")), got shape ", shape_str(*g_opt));
-    at::Tensor g = g_opt->reshape({B, H1 * W1, h * w});
-    if (fmap2.has_value()) {
-      // d fmap1 += scale * pool_l(fmap2) g^T
-      grad1_flat.baddbmm_(pooled[l].reshape({B, C, h * w}), g.transpose(1, 2), 1.0, scale);
-    }
-    if (fmap1.has_value()) {
-      // d pool_l(fmap2) = scale * fmap1 g, then the adjoint of the pooling
-      at::Tensor gp = at::bmm(f1, g).mul_(scale).view({B, C, h, w});
-      corr::unpool_add(grad2, gp, l);
-    }
+    TORCH_CHECK(g_opt->numel() == B * HW1 * h * w, "grads[", l, "] must have ", B * HW1 * h * w,
+                " elements (level shape (", B * HW1, ", ", h, ", ", w, ")), got shape ", shape_str(*g_opt));
+    glevels.push_back(g_opt->reshape({B, HW1, h * w}).contiguous());
   }
+  constexpr int64_t kRows = 16, kCells = 64;
+  AT_DISPATCH_FLOATING_TYPES(opts->dtype().toScalarType(), "_corr_pyramid_backward", [&] {
+    scalar_t* gf1p = gf1.mutable_data_ptr<scalar_t>();
+    for (int64_t l = 0; l < num_levels; ++l) {
+      if (!glevels[l].defined()) continue;
+      const int64_t hw = (H2 >> l) * (W2 >> l);
+      const scalar_t* gp = glevels[l].const_data_ptr<scalar_t>();
+      if (fmap2.has_value()) {  // d f1[i] += sum_q G[i, q] pool_l(fmap2)[q]
+        const scalar_t* pp = pooled[l].const_data_ptr<scalar_t>();
+        const int64_t per_b = (HW1 + kRows - 1) / kRows;
+        at::parallel_for(0, B * per_b, 1, [&](int64_t kb, int64_t ke) {
+          for (int64_t k = kb; k < ke; ++k) {
+            const int64_t b = k / per_b, i0 = (k - b * per_b) * kRows, i1 = std::min(HW1, i0 + kRows);
+            for (int64_t q0 = 0; q0 < hw; q0 += kCells)
+              for (int64_t i = i0; i < i1; ++i) {
+                const scalar_t* gi = gp + (b * HW1 + i) * hw;
+                scalar_t* yi = gf1p + (b * HW1 + i) * C;
+                for (int64_t q = q0; q < std::min(hw, q0 + kCells); ++q)
+                  if (gi[q] != 0) corr::axpy(gi[q], pp + (b * hw + q) * C, yi, C);
+              }
+          }
+        });
+      }
+      if (fmap1.has_value()) {  // d pool_l(fmap2)[q] = sum_i G[i, q] f1[i], then the adjoint of the pooling
+        at::Tensor gpool = at::zeros({B, hw, C}, *opts);
+        scalar_t* gq = gpool.mutable_data_ptr<scalar_t>();
+        const scalar_t* fp = f1.const_data_ptr<scalar_t>();
+        const int64_t per_b = (hw + kCells - 1) / kCells;
+        at::parallel_for(0, B * per_b, 1, [&](int64_t kb, int64_t ke) {
+          for (int64_t k = kb; k < ke; ++k) {
+            const int64_t b = k / per_b, q0 = (k - b * per_b) * kCells, q1 = std::min(hw, q0 + kCells);
+            for (int64_t i = 0; i < HW1; ++i) {
+              const scalar_t* gi = gp + (b * HW1 + i) * hw;
+              const scalar_t* xi = fp + (b * HW1 + i) * C;
+              for (int64_t q = q0; q < q1; ++q)
+                if (gi[q] != 0) corr::axpy(gi[q], xi, gq + (b * hw + q) * C, C);
+            }
+          }
+        });
+        gpool.mul_(scale);
+        corr::unpool_add(grad2, gpool.view({B, H2 >> l, W2 >> l, C}).permute({0, 3, 1, 2}), l);
+      }
+    }
+  });
+  if (fmap2.has_value()) grad1.copy_(gf1.mul_(scale).transpose(1, 2).reshape({B, C, H1, W1}));
   return {grad1, grad2};
 }
 
