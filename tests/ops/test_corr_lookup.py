@@ -218,7 +218,8 @@ class TestCorrBlock:
         coords = pixel_grid(1, 3, 4).requires_grad_()
         torch.library.opcheck(
             torch.ops.raft_msf._corr_lookup_fused,
-            (block.corr_pyramid, block._fmap1_cl.detach().requires_grad_(), [t.detach().requires_grad_() for t in block._fmap2_cl], coords, 1),
+            (block.corr_pyramid, block._fused()[0].detach().requires_grad_(),
+             [t.detach().requires_grad_() for t in block._fused()[1]], coords, 1),
         )
 
     @pytest.mark.grad
