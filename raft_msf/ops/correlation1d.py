@@ -36,6 +36,7 @@ import torch
 from torch import Tensor
 
 from . import reference
+from ._autograd import register_first_order_only
 from ._dispatch import use_reference
 from .correlation import (
     _MAX_LEVELS,
@@ -293,6 +294,10 @@ def _corr1d_lookup_alt_backward(ctx, grad):
 torch.library.register_autograd(
     "raft_msf::corr1d_lookup_alt", _corr1d_lookup_alt_backward, setup_context=_corr1d_lookup_alt_setup
 )
+
+for _name, _public in (("_corr1d_pyramid_backward", "corr1d_pyramid"), ("_corr1d_lookup_backward", "corr1d_lookup"),
+                       ("_corr1d_lookup_alt_backward", "corr1d_lookup_alt"), ("_corr1d_block_backward", "CorrBlock1D")):
+    register_first_order_only(_name, _public)
 
 
 # --------------------------------------------------------------------------------------------

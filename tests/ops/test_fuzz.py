@@ -53,6 +53,14 @@ COVERAGE = {
     "_corr_lookup_fused": "test_fuzz_correlation", "_corr_lookup_fused_backward": "test_fuzz_correlation",
     "_corr_block_backward": "test_fuzz_correlation",
     "_parallel_threads_used": "test_fuzz_parallel_threads_used",
+    # 1-D (stereo) correlation: the private backward ops run through the public ops' autograd
+    "corr1d_pyramid": "test_fuzz_correlation_1d", "_corr1d_pyramid_backward": "test_fuzz_correlation_1d",
+    "corr1d_lookup": "test_fuzz_correlation_1d", "_corr1d_lookup_backward": "test_fuzz_correlation_1d",
+    "corr1d_lookup_alt": "test_fuzz_correlation_1d", "_corr1d_lookup_alt_backward": "test_fuzz_correlation_1d",
+    "_corr1d_block_backward": "test_fuzz_correlation_1d",
+    # run-time ISA dispatch of the vectorised lookup
+    "_cpu_capability": "test_fuzz_cpu_capability", "_cpu_capabilities": "test_fuzz_cpu_capability",
+    "_set_cpu_capability": "test_fuzz_cpu_capability",
 }
 
 
@@ -402,6 +410,68 @@ def _fuzz_private_correlation(data, g, f1, f2, c1, c2, levels, radius, scale) ->
     _expect_error(lambda: _ops._corr_lookup_alt_backward(grad, None, _shrink(f2, 3), c1, *sizes, levels, radius,
                                                          scale, True, False, False))
     _expect_error(lambda: _ops._corr_pyramid_backward(list(glevels), _shrink(f1, 3), f2, *sizes, scale))
+
+
+@FUZZ
+@given(data=st.data())
+def test_fuzz_correlation_1d(data):
+    g = _gen(data)
+    dtype = data.draw(st.sampled_from(DTYPES))
+    b, c, h = data.draw(st.integers(0, 2)), data.draw(st.integers(0, 3)), data.draw(st.integers(0, 3))
+    w1, w2 = data.draw(st.integers(0, 5)), data.draw(st.integers(1, 9))
+    levels = data.draw(st.integers(1, w2.bit_length()), label="levels")
+    radius = data.draw(st.integers(0, 3), label="radius")
+    f1 = _layout(data, torch.randn(b, c, h, w1, generator=g, dtype=dtype))
+    f2 = _layout(data, torch.randn(b, c, h, w2, generator=g, dtype=dtype))
+    c1 = _coords(data, g, b, h, w1, h, w2, dtype)[:, :1].contiguous()
+    scale = 1.0 / math.sqrt(c) if c else 1.0
+
+    pyramid = lambda a, z: ops.corr1d_pyramid(a, z, levels)  # noqa: E731
+    pyramid_ref = lambda a, z: reference.corr1d_pyramid(a, z, levels, scale)  # noqa: E731
+    _compare(pyramid, pyramid_ref, [f1, f2], data, finite_outputs=True)
+
+    vol = reference.corr1d_pyramid(f1, f2, levels, scale)
+    lookup = lambda c_, *lv: ops.corr1d_lookup(list(lv), c_, radius)  # noqa: E731
+    lookup_ref = lambda c_, *lv: reference.corr1d_lookup(list(lv), c_, radius)  # noqa: E731
+    _compare(lookup, lookup_ref, [c1, *vol], data, finite_outputs=True)
+
+    alt = lambda a, z, c_: ops.corr1d_lookup_alt(a, z, c_, levels, radius)  # noqa: E731
+    alt_ref = lambda a, z, c_: reference.corr1d_lookup_alt(a, z, c_, levels, radius, scale)  # noqa: E731
+    _compare(alt, alt_ref, [f1, f2, c1], data, finite_outputs=True)
+
+    def block(a, z, x):
+        return ops.CorrBlock1D(a, z, num_levels=levels, radius=radius)(x)
+
+    def block_ref(a, z, x):  # the block's output is float32, as RAFT-Stereo's .float()
+        return reference.corr1d_lookup(reference.corr1d_pyramid(a, z, levels, scale), x, radius).float()
+
+    _compare(block, block_ref, [f1, f2, c1], data, finite_outputs=True)
+
+
+@FUZZ
+@given(data=st.data())
+def test_fuzz_cpu_capability(data):
+    from raft_msf.ops import _isa
+
+    supported = _ops._cpu_capabilities()
+    assert supported and set(supported) <= set(_isa.CAPABILITIES)
+    before = _ops._cpu_capability()
+    assert before in supported
+    name = data.draw(st.sampled_from(list(_isa.CAPABILITIES) + ["sse9", ""]), label="capability")
+    g = _gen(data)
+    f1, f2 = torch.randn(1, 3, 2, 5, generator=g), torch.randn(1, 3, 6, 7, generator=g)
+    coords = _coords(data, g, 1, 2, 5, 6, 7, torch.float32)
+    try:
+        if name not in supported:
+            _expect_error(lambda: _ops._set_cpu_capability(name))
+            assert _ops._cpu_capability() == before
+            return
+        _ops._set_cpu_capability(name)
+        assert _ops._cpu_capability() == name
+        vol = ops.corr_pyramid(f1, f2, 2)
+        _close(ops.corr_lookup(vol, coords, 2), reference.corr_lookup(vol, coords, 2), f"corr_lookup on {name}")
+    finally:
+        _ops._set_cpu_capability(before)
 
 
 def _pool(t: torch.Tensor) -> torch.Tensor:
