@@ -27,6 +27,7 @@ __all__ = [
     "DISP_EPS",
     "check_intrinsics",
     "scale_intrinsics",
+    "pool_intrinsics",
     "crop_intrinsics",
     "flip_intrinsics",
     "pixel_grid",
@@ -63,6 +64,19 @@ def scale_intrinsics(K: Tensor, scale_x: float, scale_y: float) -> Tensor:
     out = K.clone()
     out[:, 0, :] = K[:, 0, :] * scale_x
     out[:, 1, :] = K[:, 1, :] * scale_y
+    return out
+
+
+def pool_intrinsics(K: Tensor, factor: int) -> Tensor:
+    """Intrinsics of the grid made by ``factor`` x ``factor`` average pooling. (B, 3, 3).
+
+    With pixel centres at integers, coarse pixel i covers fine pixels factor*i .. factor*i + factor - 1,
+    centred at x = factor * x' + (factor - 1) / 2; so x' = (x - (factor - 1) / 2) / factor, which
+    divides f by ``factor`` and maps c to (c - (factor - 1) / 2) / factor.
+    """
+    shift = (factor - 1) / 2
+    out = K.clone()
+    out[:, :2, :] = (K[:, :2, :] - shift * K[:, 2:3, :]) / factor
     return out
 
 

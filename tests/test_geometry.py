@@ -109,3 +109,22 @@ def test_device_and_dtype_follow_input():
     depth = torch.ones(1, 1, 2, 3, dtype=torch.float32)
     points = g.backproject(depth, make_K(dtype=torch.float64))
     assert points.dtype == torch.float32 and not math.isnan(points.sum().item())
+
+
+@pytest.mark.parametrize("factor", [2, 4])
+def test_pool_intrinsics_match_average_pooling(factor):
+    # Average pooling of the fine pixel coordinates gives the fine position of each coarse pixel
+    # centre; the coarse intrinsics must send a 3-D point to the coarse pixel at that position.
+    H, W = 8, 16
+    K = torch.tensor([[[20.0, 0.3, 7.2], [0.0, 18.0, 3.9], [0.0, 0.0, 1.0]]], dtype=torch.float64)
+    Kc = g.pool_intrinsics(K, factor)
+    v, u = torch.meshgrid(torch.arange(H, dtype=torch.float64), torch.arange(W, dtype=torch.float64), indexing="ij")
+    fine_u = torch.nn.functional.avg_pool2d(u[None, None], factor)[0, 0]
+    fine_v = torch.nn.functional.avg_pool2d(v[None, None], factor)[0, 0]
+    vc, uc = torch.meshgrid(torch.arange(H // factor, dtype=torch.float64),
+                            torch.arange(W // factor, dtype=torch.float64), indexing="ij")
+    ones = torch.ones_like(uc)
+    rays_coarse = torch.linalg.solve(Kc[0], torch.stack([uc, vc, ones]).reshape(3, -1))
+    rays_fine = torch.linalg.solve(K[0], torch.stack([fine_u, fine_v, ones]).reshape(3, -1))
+    torch.testing.assert_close(rays_coarse, rays_fine)
+    torch.testing.assert_close(g.pool_intrinsics(K, 1), K)

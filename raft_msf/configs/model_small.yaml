@@ -21,6 +21,7 @@ mask_detach: true
 mask_init: bilinear            # release: default (PyTorch init)
 upsample_padding: replicate    # release: zeros
 first_lookup_raw_logit: false
+sf_update_scale: 1.0           # metres per unit of the sf head's output (the release: 1)
 iters: 6
 mixed_precision: false
 baseline: 0.54

@@ -48,9 +48,10 @@ from dataclasses import dataclass
 from typing import Dict, List, NamedTuple, Optional, Protocol, Sequence
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
-from ..geometry import KITTI_BASELINE_M, check_intrinsics, flip_intrinsics
+from ..geometry import KITTI_BASELINE_M, check_intrinsics, flip_intrinsics, pool_intrinsics
 from ._utils import check_map, check_same_shape
 from .disparity import disparity_loss
 from .occlusion import stereo_occlusion_mask
@@ -197,6 +198,10 @@ def run_selfsup_passes(model: nn.Module, images: StereoImages, K_l: Tensor, K_r:
     return SelfSupPasses(fwd, bwd, disp_r1, disp_r2)
 
 
+#: A pixel of a downsampled occlusion mask is kept when at least this share of its fine pixels is.
+MASK_KEEP_FRACTION = 0.5
+
+
 class SelfSupSceneFlowLoss(nn.Module):
     """Self-supervised scene-flow + disparity loss over all GRU iterations, max-balanced.
 
@@ -226,6 +231,13 @@ class SelfSupSceneFlowLoss(nn.Module):
         sf_photometric: distance of the scene-flow image term: ``"ssim_l1"`` (Self-Mono-SF,
             RAFT-MSF) or ``"census"`` (soft ternary census, UnFlow / Multi-Mono-SF). The stereo
             (disparity) term always uses SSIM + L1.
+        sf_image_scales: the scene-flow image term is the mean of this term at full resolution
+            and at 2x, 4x, ... (``sf_image_scales - 1`` more) area-downsampled copies of the
+            images, disparities, scene flows and occlusion masks, with the intrinsics of the
+            coarser grids (:func:`raft_msf.geometry.pool_intrinsics`). A coarse copy sees a displacement of d
+            pixels as d / 2^s, so its photometric error stays informative for motions far
+            beyond the one or two pixels where a full-resolution image gradient points the
+            right way (coarse-to-fine photometric loss). 1: the paper (full resolution only).
     """
 
     def __init__(
@@ -243,6 +255,7 @@ class SelfSupSceneFlowLoss(nn.Module):
         smooth_reference_width: Optional[float] = None,
         sf_photometric: Photometric = "ssim_l1",
         balance: str = "max",
+        sf_image_scales: int = 1,
     ) -> None:
         super().__init__()
         for name, value in (
@@ -263,6 +276,8 @@ class SelfSupSceneFlowLoss(nn.Module):
             raise ValueError(f"smooth_reference_width must be > 0 or None, got {smooth_reference_width}")
         if balance not in BALANCE_MODES:
             raise ValueError(f"balance must be one of {BALANCE_MODES}, got {balance!r}")
+        if isinstance(sf_image_scales, bool) or not isinstance(sf_image_scales, int) or sf_image_scales < 1:
+            raise ValueError(f"sf_image_scales must be an int >= 1, got {sf_image_scales!r}")
         if sf_photometric not in PHOTOMETRIC_KINDS:
             raise ValueError(f"sf_photometric must be one of {PHOTOMETRIC_KINDS}, got {sf_photometric!r}")
         self.ssim_weight = ssim_weight
@@ -278,6 +293,7 @@ class SelfSupSceneFlowLoss(nn.Module):
         self.smooth_reference_width = smooth_reference_width
         self.sf_photometric = sf_photometric
         self.balance = balance
+        self.sf_image_scales = sf_image_scales
 
     def extra_repr(self) -> str:
         return (
@@ -287,7 +303,8 @@ class SelfSupSceneFlowLoss(nn.Module):
             f"smooth_beta={self.smooth_beta}, gamma={self.gamma}, "
             f"per_iteration_smooth_divisor={self.per_iteration_smooth_divisor}, baseline={self.baseline}, "
             f"use_occlusion={self.use_occlusion}, smooth_reference_width={self.smooth_reference_width}, "
-            f"sf_photometric={self.sf_photometric!r}, balance={self.balance!r}"
+            f"sf_photometric={self.sf_photometric!r}, balance={self.balance!r}, "
+            f"sf_image_scales={self.sf_image_scales}"
         )
 
     def _check_predictions(
@@ -317,6 +334,23 @@ class SelfSupSceneFlowLoss(nn.Module):
                     )
         return lengths["fwd.disp"]
 
+    def _coarse_sf_image(self, factor: int, images: StereoImages, disp1: Tensor, disp2: Tensor, sf_fwd: Tensor,
+                         sf_bwd: Tensor, K: Tensor, occ1: Optional[Tensor], occ2: Optional[Tensor]) -> Tensor:
+        """The scene-flow image term on ``factor``x area-downsampled copies (disparity is a fraction of W: unchanged)."""
+        def down(x: Tensor) -> Tensor:
+            return F.avg_pool2d(x, factor)
+
+        def down_mask(mask: Optional[Tensor]) -> Optional[Tensor]:
+            return None if mask is None else down(mask.to(images.left1.dtype)) >= MASK_KEEP_FRACTION
+
+        coarse = scene_flow_loss(
+            down(images.left1), down(images.left2), down(disp1), down(disp2), down(sf_fwd), down(sf_bwd),
+            pool_intrinsics(K, factor), down_mask(occ1), down_mask(occ2),
+            disocclusion=self.use_occlusion, ssim_weight=self.ssim_weight, smooth_beta=self.smooth_beta,
+            baseline=self.baseline, photometric=self.sf_photometric,
+        )
+        return coarse.image
+
     def forward(
         self,
         images: StereoImages,
@@ -325,6 +359,7 @@ class SelfSupSceneFlowLoss(nn.Module):
         bwd: SceneFlowPrediction,
         disp_r1: Optional[Sequence[Tensor]] = None,
         disp_r2: Optional[Sequence[Tensor]] = None,
+        include_sf: bool = True,
     ) -> LossOutput:
         """Total loss over all iterations.
 
@@ -335,6 +370,8 @@ class SelfSupSceneFlowLoss(nn.Module):
             bwd: L2 -> L1 pass: ``disp`` of t+1, ``sf`` t+1 -> t.
             disp_r1, disp_r2: N x (B, 1, H, W) right-view disparities of t and t+1 (flipped
                 back, no grad needed: only the detached occlusion masks use them).
+            include_sf: False makes the total L_D alone (a disparity-only training phase); the
+                scene-flow terms are still computed and returned for logging.
 
         Returns:
             LossOutput(total, terms); see the module docstring for the terms.
@@ -373,21 +410,28 @@ class SelfSupSceneFlowLoss(nn.Module):
                 baseline=self.baseline,
                 photometric=self.sf_photometric,
             )
+            sf_image = sf.image
+            for level in range(1, self.sf_image_scales):
+                sf_image = sf_image + self._coarse_sf_image(
+                    2**level, images, fwd.disp[i], bwd.disp[i], fwd.sf[i], bwd.sf[i], K, occ1, occ2)
+            sf_image = sf_image / self.sf_image_scales
             sf_smooth = sf.smoothness / divisor
             parts = {
                 "disp": disp_photo + self.disp_smooth_weight * disp_smooth,
-                "sf": sf.image + self.sf_points_weight * sf.points + self.sf_smooth_weight * sf_smooth
+                "sf": sf_image + self.sf_points_weight * sf.points + self.sf_smooth_weight * sf_smooth
                 + self.sf_consistency_weight * sf.consistency,
                 "disp_photo": disp_photo,
                 "disp_smooth": disp_smooth,
-                "sf_image": sf.image,
+                "sf_image": sf_image,
                 "sf_points": sf.points,
                 "sf_smooth": sf_smooth,
                 "sf_consistency": sf.consistency,
             }
             for name in names:
                 sums[name] = sums[name] + weight * parts[name]
-        if self.balance == "max":
+        if not include_sf:
+            total = sums["disp"]
+        elif self.balance == "max":
             total = balance_by_max(sums["disp"], sums["sf"])
         else:
             total = sums["disp"] + sums["sf"]

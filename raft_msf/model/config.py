@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -57,6 +58,9 @@ class RAFTMSFConfig:
             field stays constant) or 'zeros' (RAFT and the release).
         first_lookup_raw_logit: first lookup projects with logit * max_disp without the sigmoid (the
             release); False uses sigmoid(logit) * max_disp for every lookup.
+        sf_update_scale: factor on the scene-flow head's output: each update adds
+            sf_update_scale * sf_head(h) metres (1 = the release). Adam's steps are scale-free in the
+            parameters, so this sets how fast the scene flow can move (docs/flow_learning.md).
         iters: recurrent updates per forward pass.
         mixed_precision: autocast (bfloat16 on CPU, float16 on CUDA) around the encoders and the
             update block; correlation, geometry and upsampling stay in float32. On CPUs with
@@ -86,6 +90,7 @@ class RAFTMSFConfig:
     mask_init: MaskInit = "bilinear"
     upsample_padding: UpsamplePadding = "replicate"
     first_lookup_raw_logit: bool = False
+    sf_update_scale: float = 1.0
     iters: int = 10
     mixed_precision: bool = False
     baseline: float = KITTI_BASELINE_M
@@ -112,6 +117,8 @@ class RAFTMSFConfig:
             raise ValueError(f"corr_radius must be >= 0, got {self.corr_radius!r}")
         if self.motion_dim <= 6:
             raise ValueError(f"motion_dim must exceed the 6 raw state channels, got {self.motion_dim!r}")
+        if not (math.isfinite(self.sf_update_scale) and self.sf_update_scale > 0):
+            raise ValueError(f"sf_update_scale must be a positive finite number, got {self.sf_update_scale!r}")
         if not self.baseline > 0:
             raise ValueError(f"baseline must be positive (metres), got {self.baseline!r}")
         if not 0 < self.max_disp <= 1:

@@ -113,6 +113,7 @@ class RAFTMSF(nn.Module):
         mask_init: MaskInit = "bilinear",
         upsample_padding: UpsamplePadding = "replicate",
         first_lookup_raw_logit: bool = False,
+        sf_update_scale: float = 1.0,
         iters: int = 10,
         mixed_precision: bool = False,
         baseline: float = KITTI_BASELINE_M,
@@ -288,7 +289,7 @@ class RAFTMSF(nn.Module):
                     net, inp, corr, flow8.detach(), logit_in, sf)
             base = disp_logit if (itr == 0 and cfg.disp_init_grad) else logit_in
             disp_logit = base + delta_logit.float()
-            sf = sf + delta_sf.float()
+            sf = sf + cfg.sf_update_scale * delta_sf.float()
             with record_function("raft_msf.upsample"):
                 mask = mask.float()
                 pad = cfg.upsample_padding

@@ -111,6 +111,7 @@ class LossConfig:
     smooth_reference_width: Optional[float] = None  # 832: smoothness scaled by (W/832)^2, the paper's balance at any width
     sf_photometric: Literal["ssim_l1", "census"] = "ssim_l1"  # scene-flow image term: Self-Mono-SF's or a soft census
     balance: Literal["max", "none"] = "max"  # L_D, L_S rescaled to the larger (the paper) or summed
+    sf_image_scales: int = 1  # sf image term averaged over full and 2x, 4x, ... downsampled copies; 1: the paper
 
 
 @dataclass
@@ -159,6 +160,7 @@ class TrainConfig:
     mixed_precision: MixedPrecision = "none"  # bf16 works on CPU and GPU; fp16 (with GradScaler) needs CUDA
     checkpoint_every: int = 1000
     keep_checkpoints: int = 3  # numbered checkpoints kept (the newest); 0: keep all
+    disparity_only_steps: int = 0  # train on L_D alone for the first N steps (sf terms still logged); 0: the paper
     val_every: int = 0  # 0: no validation during training
     log_every: int = 10
     seed: int = 1
@@ -234,6 +236,7 @@ class TrainConfig:
             "checkpoint_every": self.checkpoint_every,
             "keep_checkpoints": self.keep_checkpoints,
             "val_every": self.val_every,
+            "disparity_only_steps": self.disparity_only_steps,
             "image_every": self.image_every,
             "data.num_workers": self.data.num_workers,
             "finetune.raw_per_batch": self.finetune.raw_per_batch,

@@ -170,14 +170,14 @@ class FinetuneTrainer(Trainer):
         merged["targets"] = {k: crop[k] for k in ("disp1", "disp1_valid", "disp2", "disp2_valid", "flow", "flow_valid")}
         return merged
 
-    def compute_loss(self, model: nn.Module, loss_fn: nn.Module, batch: Dict[str, Any]):
+    def compute_loss(self, model: nn.Module, loss_fn: nn.Module, batch: Dict[str, Any], include_sf: bool = True):
         from raft_msf.geometry import flip_intrinsics
         from raft_msf.inference import flip_back, flip_postprocess
         from raft_msf.losses import FinetuneTargets, StereoImages, run_selfsup_passes
 
         images = StereoImages(batch["l1"], batch["l2"], batch["r1"], batch["r2"])
         passes = run_selfsup_passes(model, images, batch["K_l"], batch["K_r"])
-        unsup = loss_fn.selfsup(images, batch["K_l"], *passes)
+        unsup = loss_fn.selfsup(images, batch["K_l"], *passes, include_sf=include_sf)
         n = batch["num_gt"]
         width = images.width
         # flipped-left pass of the GT examples (with autograd) for the post-processed outputs

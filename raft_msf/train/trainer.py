@@ -195,8 +195,8 @@ class _StepModule(nn.Module):
         self.loss_fn = loss_fn
         self._trainer = [trainer]  # a list: not registered as a submodule
 
-    def forward(self, batch: Dict[str, Any]):
-        return self._trainer[0].compute_loss(self.model, self.loss_fn, batch)
+    def forward(self, batch: Dict[str, Any], include_sf: bool = True):
+        return self._trainer[0].compute_loss(self.model, self.loss_fn, batch, include_sf=include_sf)
 
 
 class Trainer:
@@ -320,13 +320,16 @@ class Trainer:
             batch = augment(batch, generator=generator)
         return batch
 
-    def compute_loss(self, model: nn.Module, loss_fn: nn.Module, batch: Dict[str, Any]):
-        """The four passes and the self-supervised loss; returns (total, terms dict, fwd pass)."""
+    def compute_loss(self, model: nn.Module, loss_fn: nn.Module, batch: Dict[str, Any], include_sf: bool = True):
+        """The four passes and the self-supervised loss; returns (total, terms dict, fwd pass).
+
+        ``include_sf=False`` trains on L_D alone (``disparity_only_steps``); the terms are all logged.
+        """
         from raft_msf.losses import StereoImages, run_selfsup_passes
 
         images = StereoImages(batch["l1"], batch["l2"], batch["r1"], batch["r2"])
         passes = run_selfsup_passes(model, images, batch["K_l"], batch["K_r"])
-        out = loss_fn(images, batch["K_l"], *passes)
+        out = loss_fn(images, batch["K_l"], *passes, include_sf=include_sf)
         return out.total, out.terms, passes.fwd
 
     # ---- the loop ----------------------------------------------------------------------------
@@ -421,7 +424,7 @@ class Trainer:
                     batch = self.prepare_batch(raw, augment, self._micro_generator(aug_gen, step, micro))
                     sync = ddp is None or micro == cfg.grad_accum_steps - 1
                     with (contextlib.nullcontext() if sync else ddp.no_sync()):
-                        total, terms, fwd = step_module(batch)
+                        total, terms, fwd = step_module(batch, include_sf=step >= cfg.disparity_only_steps)
                         if not torch.isfinite(total.detach()):
                             raise FloatingPointError(
                                 f"training loss is {total.item()} at step {step} (micro-batch {micro}); "

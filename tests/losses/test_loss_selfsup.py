@@ -212,3 +212,31 @@ def test_balance_none_adds_the_two_losses(plane_scene):
     assert torch.isclose(balanced.total, 2 * torch.maximum(balanced.terms["disp"], balanced.terms["sf"]))
     with pytest.raises(ValueError, match="balance"):
         SelfSupSceneFlowLoss(balance="mean")
+
+
+@pytest.mark.parametrize("balance", ["max", "none"])
+def test_include_sf_false_is_the_disparity_loss_alone(plane_scene, balance):
+    inputs = _scene_inputs(plane_scene, iters=2, perturb=0.05)
+    full = SelfSupSceneFlowLoss(balance=balance)(*inputs)
+    disp_only = SelfSupSceneFlowLoss(balance=balance)(*inputs, include_sf=False)
+    assert torch.isclose(disp_only.total, full.terms["disp"])
+    # the scene-flow terms are still reported, unchanged
+    for name in ("sf", "sf_image", "sf_points", "sf_smooth"):
+        assert torch.equal(disp_only.terms[name], full.terms[name]), name
+
+
+def test_sf_image_scales_average_the_image_term_over_a_pyramid(plane_scene):
+    inputs = _scene_inputs(plane_scene, iters=2, perturb=0.05)
+    one = SelfSupSceneFlowLoss()(*inputs).terms
+    three = SelfSupSceneFlowLoss(sf_image_scales=3)(*inputs).terms
+    for name in ("disp", "disp_photo", "disp_smooth", "sf_points", "sf_smooth", "sf_consistency"):
+        assert torch.equal(three[name], one[name]), name
+    assert not torch.isclose(three["sf_image"], one["sf_image"])
+    assert torch.isclose(three["sf"] - three["sf_image"], one["sf"] - one["sf_image"])
+    # The coarse copies see the same scene: the GT scene flow scores better than a perturbed one at each scale.
+    right = SelfSupSceneFlowLoss(sf_image_scales=3)(*_scene_inputs(plane_scene, iters=1)).terms["sf_image"]
+    wrong = SelfSupSceneFlowLoss(sf_image_scales=3)(*_scene_inputs(plane_scene, iters=1, perturb=0.1)).terms["sf_image"]
+    assert right < 0.5 * wrong
+    for bad in (0, 1.5, True):
+        with pytest.raises(ValueError, match="sf_image_scales must be an int >= 1"):
+            SelfSupSceneFlowLoss(sf_image_scales=bad)

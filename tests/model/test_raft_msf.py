@@ -222,6 +222,24 @@ def test_first_lookup_raw_logit_switch(monkeypatch):
     assert not torch.allclose(d_release, d_paper)
 
 
+def test_sf_update_scale_scales_the_first_scene_flow_update():
+    img1, img2 = smooth_pair(1, H, W)
+    K = intrinsics(1, H, W)
+    base = tiny_model().eval()
+    scaled = tiny_model(sf_update_scale=2.5).eval()
+    scaled.load_state_dict(base.state_dict())
+    with torch.no_grad():
+        out1 = base(img1, img2, K, iters=1)
+        out2 = scaled(img1, img2, K, iters=1)
+    assert out1.sf[-1].abs().max() > 0
+    # One update from sf = 0: the same disparity, 2.5x the scene flow (convex upsampling is linear).
+    torch.testing.assert_close(out2.disp[-1], out1.disp[-1])
+    torch.testing.assert_close(out2.sf[-1], 2.5 * out1.sf[-1])
+    for bad in (0.0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match="sf_update_scale must be a positive finite number"):
+            RAFTMSF(sf_update_scale=bad)
+
+
 @pytest.mark.parametrize("mask_detach", [True, False])
 def test_mask_detach_switch(mask_detach):
     torch.manual_seed(0)

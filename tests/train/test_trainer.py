@@ -213,6 +213,27 @@ def test_tensorboard_writes_events_when_installed(synthetic_root, tmp_path):
     assert list((tmp_path / "tb" / "tensorboard").glob("events.out.tfevents.*"))
 
 
+def test_disparity_only_steps_keep_the_scene_flow_head_out_of_training(synthetic_root, tmp_path):
+    def sf_heads(name, disparity_only_steps):
+        cfg = load_train_config(None, tiny_overrides(synthetic_root, tmp_path / name, total_steps=2, checkpoint_every=1,
+                                                     keep_checkpoints=0, disparity_only_steps=disparity_only_steps))
+        train(cfg)
+        return [{k: v for k, v in _params(p).items() if k.startswith("update_block.sf_head.")}
+                for p in list_checkpoints(Path(cfg.output_dir) / "checkpoints")]
+
+    def same(a, b):
+        return all(torch.equal(a[k], b[k]) for k in a)
+
+    initial = sf_heads("frozen", 2)[-1]  # L_D only throughout: the sf head keeps its initial weights
+    phased = sf_heads("phased", 1)
+    plain = sf_heads("plain", 0)
+    assert initial and len(phased) == len(plain) == 2
+    assert same(phased[0], initial) and not same(phased[1], initial)
+    assert not same(plain[0], initial)
+    with pytest.raises(ConfigError, match="disparity_only_steps must be >= 0"):
+        load_train_config(None, tiny_overrides(synthetic_root, tmp_path / "bad", disparity_only_steps=-1))
+
+
 def test_bf16_step_on_cpu(synthetic_root, tmp_path):
     cfg = load_train_config(None, tiny_overrides(synthetic_root, tmp_path / "bf16", total_steps=1,
                                                  mixed_precision="bf16"))
