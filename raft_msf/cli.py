@@ -419,7 +419,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("demo", help="synthetic data -> self-supervised training -> KITTI-metric report (the main job)")
     p.add_argument("--preset", choices=sorted(DEMO_PRESETS), default="default",
-                   help="starting values of the options below ('long': about an hour on 2 cores); "
+                   help="starting values of the options below ('long': about half an hour on 2 cores); "
                         "options given explicitly win")
     add_dataclass_arguments(p, DemoConfig, skip=("preset", "train_overrides"), omit_unset=True)
     p.add_argument("--set", action="append", metavar="KEY=VALUE",

@@ -14,7 +14,8 @@ class DemoConfig:
     """Options of ``raft-msf demo`` (each field is a command-line option of the same name).
 
     The defaults finish in about ten minutes on 2 CPU cores (``--preset long``: about half
-    an hour); raise ``train_steps``, the data sizes or the image size for a longer, better run.
+    an hour); raise ``train_steps``, the data sizes or the image size for a longer run
+    (docs/flow_learning.md has what the longer runs measured).
     ``train_overrides`` are extra ``key.sub=value`` settings of the training config (``--set``),
     applied after the demo's own, e.g. ``loss.sf_smooth_weight=200`` or ``model.mask_init=default``.
     ``finetune_pairs`` > 0 adds the semi-supervised stage: that many labelled synthetic pairs (of
