@@ -15,8 +15,8 @@ def test_presets_and_explicit_options():
     for name, value in DEMO_PRESETS["long"].items():
         assert getattr(long, name) == value
     assert long.preset == "long"
-    mixed = demo_config("long", train_steps=7)
-    assert mixed.train_steps == 7 and mixed.num_sequences == DEMO_PRESETS["long"]["num_sequences"]
+    mixed = demo_config("long", train_steps=7, num_sequences=3)
+    assert mixed.train_steps == 7 and mixed.num_sequences == 3 and mixed.preset == "long"
     with pytest.raises(ValueError, match="preset"):
         demo_config("huge")
     with pytest.raises(ValueError, match="unknown demo option"):
@@ -34,7 +34,7 @@ def test_cli_passes_preset_options_and_overrides(monkeypatch):
                  "--set", "model.mask_init=default", "--finetune-pairs", "2"]) == 0
     config = seen["config"]
     assert config.preset == "long" and config.train_steps == 5 and config.finetune_pairs == 2
-    assert config.num_sequences == DEMO_PRESETS["long"]["num_sequences"]
+    assert config.num_sequences == DemoConfig().num_sequences  # the long preset keeps the default drives
     assert config.train_overrides == ("loss.sf_smooth_weight=10", "model.mask_init=default")
     assert main(["demo", "--set", "no_equals_sign"]) == 2
 

@@ -72,8 +72,9 @@ class DemoConfig:
 #: Named starting points: field values that differ from the defaults.
 DEMO_PRESETS: Dict[str, Dict[str, Any]] = {
     "default": {},
-    # About half an hour on 2 cores: twice the drives, twice the steps.
-    "long": {"num_sequences": 12, "train_steps": 1000},
+    # About half an hour on 2 cores: twice the steps on the same drives. With twice the drives as
+    # well (--num-sequences 12) the measured run learned no motion (docs/flow_learning.md, (e)).
+    "long": {"train_steps": 1000},
 }
 
 
