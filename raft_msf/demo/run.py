@@ -41,7 +41,10 @@ from .report import format_report, gradient_summary, loss_curve, read_train_log,
 __all__ = ["run_demo", "DEMO_TRAIN_SETTINGS", "FINETUNE_SEED_OFFSET"]
 
 #: The demo's training recipe on top of ``train_small_cpu.yaml`` (``--set`` comes after these).
-DEMO_TRAIN_SETTINGS: Tuple[str, ...] = ()
+#: sf_update_scale 3 brings the step at which the network starts to predict motion forward
+#: (measured: step ~200 instead of ~400 at 2 threads; docs/flow_learning.md (e)); the release's 1
+#: is ``--set model.sf_update_scale=1``.
+DEMO_TRAIN_SETTINGS: Tuple[str, ...] = ("model.sf_update_scale=3",)
 #: The fine-tuning pairs come from the synthetic generator with seed + this offset: other scenes.
 FINETUNE_SEED_OFFSET = 1000
 
