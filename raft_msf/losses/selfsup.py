@@ -334,22 +334,31 @@ class SelfSupSceneFlowLoss(nn.Module):
                     )
         return lengths["fwd.disp"]
 
-    def _coarse_sf_image(self, factor: int, images: StereoImages, disp1: Tensor, disp2: Tensor, sf_fwd: Tensor,
-                         sf_bwd: Tensor, K: Tensor, occ1: Optional[Tensor], occ2: Optional[Tensor]) -> Tensor:
-        """The scene-flow image term on ``factor``x area-downsampled copies (disparity is a fraction of W: unchanged)."""
+    def _coarse_inputs(self, images: StereoImages, K: Tensor) -> List[tuple]:
+        """(factor, left1, left2, K) of each coarser scale: the same in every GRU iteration, pooled once."""
+        factor = 2 ** (self.sf_image_scales - 1)
+        if min(images.left1.shape[-2:]) < factor:
+            raise ValueError(f"sf_image_scales={self.sf_image_scales} needs images of at least {factor} x {factor} "
+                             f"pixels (the coarsest copy is 1/{factor}), got {tuple(images.left1.shape[-2:])}")
+        return [(2**s, F.avg_pool2d(images.left1, 2**s), F.avg_pool2d(images.left2, 2**s), pool_intrinsics(K, 2**s))
+                for s in range(1, self.sf_image_scales)]
+
+    def _coarse_sf_image(self, coarse: tuple, disp1: Tensor, disp2: Tensor, sf_fwd: Tensor, sf_bwd: Tensor,
+                         occ1: Optional[Tensor], occ2: Optional[Tensor]) -> Tensor:
+        """The scene-flow image term on one area-downsampled copy (disparity is a fraction of W: unchanged)."""
+        factor, left1, left2, K = coarse
+
         def down(x: Tensor) -> Tensor:
             return F.avg_pool2d(x, factor)
 
         def down_mask(mask: Optional[Tensor]) -> Optional[Tensor]:
-            return None if mask is None else down(mask.to(images.left1.dtype)) >= MASK_KEEP_FRACTION
+            return None if mask is None else down(mask.to(left1.dtype)) >= MASK_KEEP_FRACTION
 
-        coarse = scene_flow_loss(
-            down(images.left1), down(images.left2), down(disp1), down(disp2), down(sf_fwd), down(sf_bwd),
-            pool_intrinsics(K, factor), down_mask(occ1), down_mask(occ2),
+        return scene_flow_loss(
+            left1, left2, down(disp1), down(disp2), down(sf_fwd), down(sf_bwd), K, down_mask(occ1), down_mask(occ2),
             disocclusion=self.use_occlusion, ssim_weight=self.ssim_weight, smooth_beta=self.smooth_beta,
             baseline=self.baseline, photometric=self.sf_photometric,
-        )
-        return coarse.image
+        ).image
 
     def forward(
         self,
@@ -383,6 +392,7 @@ class SelfSupSceneFlowLoss(nn.Module):
         resolution = 1.0
         if self.smooth_reference_width is not None:
             resolution = (images.width / self.smooth_reference_width) ** 2
+        coarse_inputs = self._coarse_inputs(images, K)
         for i, weight in enumerate(sequence_weights(n, self.gamma)):
             divisor = (SMOOTH_DIVISOR_BASE**i if self.per_iteration_smooth_divisor else 1.0) / resolution
             if self.use_occlusion:
@@ -411,9 +421,9 @@ class SelfSupSceneFlowLoss(nn.Module):
                 photometric=self.sf_photometric,
             )
             sf_image = sf.image
-            for level in range(1, self.sf_image_scales):
-                sf_image = sf_image + self._coarse_sf_image(
-                    2**level, images, fwd.disp[i], bwd.disp[i], fwd.sf[i], bwd.sf[i], K, occ1, occ2)
+            for coarse in coarse_inputs:
+                sf_image = sf_image + self._coarse_sf_image(coarse, fwd.disp[i], bwd.disp[i], fwd.sf[i], bwd.sf[i],
+                                                            occ1, occ2)
             sf_image = sf_image / self.sf_image_scales
             sf_smooth = sf.smoothness / divisor
             parts = {

@@ -240,3 +240,7 @@ def test_sf_image_scales_average_the_image_term_over_a_pyramid(plane_scene):
     for bad in (0, 1.5, True):
         with pytest.raises(ValueError, match="sf_image_scales must be an int >= 1"):
             SelfSupSceneFlowLoss(sf_image_scales=bad)
+    h, w = inputs[0].left1.shape[-2:]
+    too_many = max(h, w).bit_length() + 1  # the coarsest copy would be smaller than one pixel
+    with pytest.raises(ValueError, match=f"sf_image_scales={too_many} needs images of at least"):
+        SelfSupSceneFlowLoss(sf_image_scales=too_many)(*inputs)
