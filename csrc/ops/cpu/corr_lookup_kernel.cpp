@@ -25,19 +25,30 @@ namespace raft_msf {
 
 namespace isa {
 
-int64_t lookup_tile_size(int64_t radius) {
-  // One level's staged outputs of a tile: K^2 * tile floats, kept within ~32 KiB (L1); up to
-  // 64 pixels, so each channel's run is 4 whole cache lines of the output.
-  constexpr int64_t kStageFloats = 8192;
+// The widest vector of any ISA copy (AVX-512: 16 floats): buffer rows and blocks are whole ones.
+constexpr int64_t kMaxLanes = 16;
+
+int64_t round_up(int64_t x, int64_t m) { return (x + m - 1) / m * m; }
+
+int64_t lookup_query_stride(int64_t radius) {
   const int64_t K = 2 * radius + 1;
-  return std::max<int64_t>(1, std::min<int64_t>(kLookupMaxTile, kStageFloats / (K * K)));
+  return round_up(K * (K + 2), kMaxLanes);
+}
+
+int64_t lookup_tile_size(int64_t radius) {
+  // A tile's buffer (tile x query stride floats) kept within ~32 KiB (L1); up to 64 pixels,
+  // so each channel's run is 4 whole cache lines of the output.
+  constexpr int64_t kBufferFloats = 8192;
+  return std::max<int64_t>(1, std::min<int64_t>(kLookupMaxTile, kBufferFloats / lookup_query_stride(radius)));
 }
 
 int64_t lookup_num_tiles(const LookupProblem& p) { return p.batch * ((p.hw1 + p.tile - 1) / p.tile); }
 
+int64_t lookup_buffer_rows(const LookupProblem& p) { return round_up(p.tile, kMaxLanes); }
+
 int64_t lookup_scratch_floats(const LookupProblem& p) {
-  const int64_t K = 2 * p.radius + 1;
-  return K * K * p.tile + K * (K + 2);
+  // the buffer, then two int32 channel tables of one query stride each
+  return lookup_buffer_rows(p) * lookup_query_stride(p.radius) + 2 * lookup_query_stride(p.radius);
 }
 
 }  // namespace isa

@@ -74,7 +74,7 @@ std::vector<at::Tensor> corr_pyramid_cpu(const at::Tensor& fmap1, const at::Tens
   for (int64_t l = 0; l < num_levels; ++l) {
     hs.push_back(H2 >> l);
     ws.push_back(W2 >> l);
-    out.push_back(at::empty({N, hs.back(), ws.back()}, fmap1.options()));
+    out.push_back(corr::empty_big({N, hs.back(), ws.back()}, fmap1.options()));
   }
   if (N == 0) return out;
   // Level 0 = scale * fmap1^T fmap2: one GEMM per batch element, called from this thread (a

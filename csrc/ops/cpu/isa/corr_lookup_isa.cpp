@@ -12,6 +12,7 @@
 // gradient (masked loads and stores at borders).
 #include <cstdint>
 #include <cstring>
+#include <new>
 
 #include "ops/cpu/isa/corr_lookup_isa.h"
 #include "ops/cpu/isa/vec.h"
@@ -132,47 +133,76 @@ inline void tile_windows(const LookupProblem& p, const TileCtx& c, int64_t l, Wi
   for (int64_t q = 0; q < c.nq; ++q) wins[q] = make_win(cx[q] * inv, cy[q] * inv, lv.h, lv.w, p.radius, K1);
 }
 
-// Channel-major staging tile[c * T + q] -> dst[c * hw1 + q], c < KK, q < nq.
-inline void write_tile(const float* tile, int64_t T, int64_t nq, int64_t KK, float* dst, int64_t hw1) {
-  for (int64_t c = 0; c < KK; ++c) {
-    const float* s = tile + c * T;
-    float* d = dst + c * hw1;
-    for (int64_t q = 0; q < nq; q += kLanes) {
-      const int n = static_cast<int>(min64(kLanes, nq - q));
-      Vec::load(s + q, n).store(d + q, n);
+// The per-query buffer of a tile: row q (stride lookup_query_stride) holds one query's K^2
+// values of a level at positions pos = b * S + off + a (a, b < K; S = K in the forward, K + 2
+// in the backward with off = 1: a zero lane before and after each of the backward's rows).
+// chan[pos] is the output channel a * K + b of a position, -1 for the padding.
+inline void channel_table(int64_t K, int64_t S, int64_t off, int64_t QS, int32_t* chan) {
+  for (int64_t pos = 0; pos < QS; ++pos) {
+    const int64_t b = pos / S, a = pos - b * S - off;
+    chan[pos] = (b < K && a >= 0 && a < K) ? static_cast<int32_t>(a * K + b) : -1;
+  }
+}
+
+// Per-query rows -> channel-major output: dst[chan[pos] * hw1 + q] = buf[q * QS + pos] for the
+// tile's nq queries, kLanes x kLanes blocks transposed in registers.
+inline void buffer_to_channels(const float* buf, int64_t QS, int64_t npos, const int32_t* chan, int64_t nq,
+                               float* dst, int64_t hw1) {
+  Vec r[kLanes];
+  for (int64_t q0 = 0; q0 < nq; q0 += kLanes) {
+    const int n = static_cast<int>(min64(kLanes, nq - q0));
+    for (int64_t blk = 0; blk < npos; blk += kLanes) {
+      for (int m = 0; m < kLanes; ++m) r[m] = Vec::loadu(buf + (q0 + m) * QS + blk);
+      Vec::transpose(r);
+      const int mmax = static_cast<int>(min64(kLanes, npos - blk));
+      for (int m = 0; m < mmax; ++m)
+        if (chan[blk + m] >= 0) r[m].store(dst + chan[blk + m] * hw1 + q0, n);
     }
   }
 }
 
-inline void read_tile(const float* src, int64_t hw1, int64_t nq, int64_t KK, float* tile, int64_t T) {
-  for (int64_t c = 0; c < KK; ++c) {
-    const float* s = src + c * hw1;
-    float* d = tile + c * T;
-    for (int64_t q = 0; q < nq; q += kLanes) {
-      const int n = static_cast<int>(min64(kLanes, nq - q));
-      Vec::load(s + q, n).store(d + q, n);
+// Channel-major gradient -> per-query rows (the inverse; padding positions read as zero).
+inline void channels_to_buffer(const float* src, int64_t hw1, const int32_t* chan, int64_t npos, int64_t nq,
+                               float* buf, int64_t QS) {
+  Vec r[kLanes];
+  for (int64_t q0 = 0; q0 < nq; q0 += kLanes) {
+    const int n = static_cast<int>(min64(kLanes, nq - q0));
+    for (int64_t blk = 0; blk < npos; blk += kLanes) {
+      for (int m = 0; m < kLanes; ++m) {
+        const int32_t c = blk + m < npos ? chan[blk + m] : -1;
+        r[m] = c >= 0 ? Vec::load(src + c * hw1 + q0, n) : Vec::zero();
+      }
+      Vec::transpose(r);
+      for (int m = 0; m < kLanes; ++m) r[m].storeu(buf + (q0 + m) * QS + blk);
     }
   }
 }
 
-// Scratch layout (lookup_scratch_floats): staging tile (KK * T), then per-query rows
-// (K * KP, KP = K + 2: one zero lane before and after each row).
+// Scratch layout (lookup_scratch_floats): the per-query buffer (lookup_buffer_rows x QS), then
+// the two channel tables (QS int32 each, stored in float slots).
 struct Scratch {
-  float* tile;
-  float* rows;
+  float* buf;
+  int32_t* chan_fwd;
+  int32_t* chan_bwd;
+  int64_t QS;
 };
 
 inline Scratch carve(const LookupProblem& p, float* s) {
   const int64_t K = 2 * p.radius + 1;
   Scratch r;
-  r.tile = s;
-  r.rows = r.tile + K * K * p.tile;
+  r.QS = lookup_query_stride(p.radius);
+  r.buf = s;
+  static_assert(sizeof(int32_t) == sizeof(float), "the channel tables reuse float slots of the scratch");
+  r.chan_fwd = new (r.buf + lookup_buffer_rows(p) * r.QS) int32_t[r.QS];  // placement: the slots become int32
+  r.chan_bwd = new (r.chan_fwd + r.QS) int32_t[r.QS];
+  channel_table(K, K, 0, r.QS, r.chan_fwd);
+  channel_table(K, K + 2, 1, r.QS, r.chan_bwd);
   return r;
 }
 
-// out rows of one window: rows[b * KP + a] = out[a][b] (a < K).
+// out rows of one window: rows[b * S + a] = out[a][b] (a < K).
 template <bool kBorder>
-inline void window_forward(const Lattice<const float>& lat, const Win& win, int64_t K, float* rows, int64_t KP) {
+inline void window_forward(const Lattice<const float>& lat, const Win& win, int64_t K, float* rows, int64_t S) {
   const Vec wx0 = Vec::set1(1.f - win.fx), wx1 = Vec::set1(win.fx);
   const Vec wy0 = Vec::set1(1.f - win.fy), wy1 = Vec::set1(win.fy);
   for (int64_t a0 = 0; a0 < K; a0 += kLanes) {
@@ -181,7 +211,7 @@ inline void window_forward(const Lattice<const float>& lat, const Win& win, int6
     for (int64_t j = 1; j <= K; ++j) {
       const Vec h_cur =
           fmadd(lattice_load<kBorder>(lat, j, a0 + 1, n), wx1, lattice_load<kBorder>(lat, j, a0, n) * wx0);
-      fmadd(h_cur, wy1, h_prev * wy0).store(rows + (j - 1) * KP + a0, n);
+      fmadd(h_cur, wy1, h_prev * wy0).store(rows + (j - 1) * S + a0, n);
       h_prev = h_cur;
     }
   }
@@ -237,7 +267,7 @@ inline void window_lattice_grad(const Win& win, int64_t K, const float* grows, i
 }  // namespace
 
 void lookup_forward(const LookupProblem& p, int64_t tile_begin, int64_t tile_end, float* scratch) {
-  const int64_t L = p.num_levels, K = 2 * p.radius + 1, K1 = K + 1, KK = K * K, KP = K + 2, T = p.tile;
+  const int64_t L = p.num_levels, K = 2 * p.radius + 1, K1 = K + 1, KK = K * K;
   const Scratch s = carve(p, scratch);
   Win wins[kLookupMaxTile];
   for (int64_t t = tile_begin; t < tile_end; ++t) {
@@ -253,28 +283,27 @@ void lookup_forward(const LookupProblem& p, int64_t tile_begin, int64_t tile_end
         if (q + kPrefetchAhead < c.nq)
           prefetch_window(lv.data + (n0 + q + kPrefetchAhead) * hw, lv.h, lv.w, wins[q + kPrefetchAhead], K1);
         const Win& win = wins[q];
+        float* rows = s.buf + q * s.QS;
         if (!win.active) {
-          for (int64_t ch = 0; ch < KK; ++ch) s.tile[ch * T + q] = 0.f;
+          std::memset(rows, 0, sizeof(float) * KK);
           continue;
         }
         const auto lat = lattice_of(lv.data + (n0 + q) * hw, lv.h, lv.w, win, K1);
         if (win.interior) {
-          window_forward<false>(lat, win, K, s.rows, KP);
+          window_forward<false>(lat, win, K, rows, K);
         } else {
-          window_forward<true>(lat, win, K, s.rows, KP);
+          window_forward<true>(lat, win, K, rows, K);
         }
-        for (int64_t a = 0; a < K; ++a)
-          for (int64_t b = 0; b < K; ++b) s.tile[(a * K + b) * T + q] = s.rows[b * KP + a];
       }
-      write_tile(s.tile, T, c.nq, KK, p.out + (c.b * L + l) * KK * p.hw1 + c.p0, p.hw1);
+      // All of the tile's rows are written before they are read back (no store-to-load stall).
+      buffer_to_channels(s.buf, s.QS, KK, s.chan_fwd, c.nq, p.out + (c.b * L + l) * KK * p.hw1 + c.p0, p.hw1);
     }
   }
 }
 
 void lookup_backward(const LookupProblem& p, int64_t tile_begin, int64_t tile_end, float* scratch) {
-  const int64_t L = p.num_levels, K = 2 * p.radius + 1, K1 = K + 1, KK = K * K, KP = K + 2, T = p.tile;
+  const int64_t L = p.num_levels, K = 2 * p.radius + 1, K1 = K + 1, KK = K * K, KP = K + 2;
   const Scratch s = carve(p, scratch);
-  for (int64_t b = 0; b < K; ++b) s.rows[b * KP] = s.rows[b * KP + K + 1] = 0.f;  // the zero lanes
   Win wins[kLookupMaxTile];
   float gx[kLookupMaxTile], gy[kLookupMaxTile];
   for (int64_t t = tile_begin; t < tile_end; ++t) {
@@ -286,23 +315,22 @@ void lookup_backward(const LookupProblem& p, int64_t tile_begin, int64_t tile_en
       const int64_t hw = lv.h * lv.w;
       const float inv = 1.f / static_cast<float>(int64_t(1) << l);
       tile_windows(p, c, l, wins);
-      read_tile(p.grad_out + (c.b * L + l) * KK * p.hw1 + c.p0, p.hw1, c.nq, KK, s.tile, T);
+      channels_to_buffer(p.grad_out + (c.b * L + l) * KK * p.hw1 + c.p0, p.hw1, s.chan_bwd, K * KP, c.nq, s.buf, s.QS);
       for (int64_t q = 0; q < c.nq; ++q) {
         const int64_t n = n0 + q;
         float* grow = p.need_pyramid ? lv.grad + n * hw : nullptr;
         if (grow) std::memset(grow, 0, sizeof(float) * hw);
         const Win& win = wins[q];
         if (!win.active) continue;
-        for (int64_t a = 0; a < K; ++a)
-          for (int64_t b = 0; b < K; ++b) s.rows[b * KP + 1 + a] = s.tile[(a * K + b) * T + q];
+        const float* rows = s.buf + q * s.QS;  // G[a][b] at rows[b * KP + 1 + a]
         if (p.need_coords) {
           if (q + 1 < c.nq) prefetch_window(lv.data + (n + 1) * hw, lv.h, lv.w, wins[q + 1], K1);
           const auto lat = lattice_of(lv.data + n * hw, lv.h, lv.w, win, K1);
           float dx, dy;
           if (win.interior) {
-            window_coords_grad<false>(lat, win, K, s.rows, KP, dx, dy);
+            window_coords_grad<false>(lat, win, K, rows, KP, dx, dy);
           } else {
-            window_coords_grad<true>(lat, win, K, s.rows, KP, dx, dy);
+            window_coords_grad<true>(lat, win, K, rows, KP, dx, dy);
           }
           gx[q] += dx * inv;
           gy[q] += dy * inv;
@@ -310,9 +338,9 @@ void lookup_backward(const LookupProblem& p, int64_t tile_begin, int64_t tile_en
         if (grow) {
           const auto lat = lattice_of(grow, lv.h, lv.w, win, K1);
           if (win.interior) {
-            window_lattice_grad<false>(win, K, s.rows, KP, lat);
+            window_lattice_grad<false>(win, K, rows, KP, lat);
           } else {
-            window_lattice_grad<true>(win, K, s.rows, KP, lat);
+            window_lattice_grad<true>(win, K, rows, KP, lat);
           }
         }
       }

@@ -8,9 +8,12 @@
 // tiles [begin, end) per thread). Per level and query, the (K+1)^2 lattice of the window
 // (K = 2r + 1) is read once; its 4 bilinear weights are shared by all K^2 taps, so the taps
 // are a horizontal then a vertical 2-tap blend of lattice rows, computed as vectors along x.
-// The tile's K^2 outputs per level are staged channel-major and written as contiguous runs
-// of `tile` pixels per channel (the output's layout), so every output cache line is written
-// whole. Results per query do not depend on the tiling or the thread count.
+// Each query's K^2 outputs of a level go to a per-query row of a tile buffer; once the whole
+// tile is done, kLanes x kLanes blocks of the buffer are transposed in registers and written
+// as runs of consecutive pixels per channel (the output's layout); the backward reads the
+// output gradient the same way in reverse. Writing all rows before reading any back keeps
+// the loads clear of pending stores. Results per query do not depend on the tiling or the
+// thread count.
 #pragma once
 
 #include <cstdint>
@@ -45,7 +48,13 @@ int64_t lookup_tile_size(int64_t radius);
 // Number of tiles of a problem (B * ceil(H1*W1 / tile)).
 int64_t lookup_num_tiles(const LookupProblem& p);
 
-// Floats of per-thread scratch that the entry points need (the caller allocates it).
+// Floats per query row of the tile buffer: K * (K + 2) rounded up to whole 16-float blocks.
+int64_t lookup_query_stride(int64_t radius);
+
+// Rows of the tile buffer: the tile rounded up to 16 (the widest transposed block).
+int64_t lookup_buffer_rows(const LookupProblem& p);
+
+// Floats of per-thread scratch that the entry points need (the caller allocates it, zeroed).
 int64_t lookup_scratch_floats(const LookupProblem& p);
 
 #define RAFT_MSF_DECLARE_LOOKUP_ISA(NS)                                                              \

@@ -39,6 +39,35 @@ struct Vec {
   // a * b + c
   friend inline Vec fmadd(Vec a, Vec b, Vec c) { return {_mm512_fmadd_ps(a.v, b.v, c.v)}; }
   // Lane sum in a fixed order (pairwise halves), so it is deterministic.
+  // Full-width load and store.
+  static inline Vec loadu(const float* p) { return {_mm512_loadu_ps(p)}; }
+  inline void storeu(float* p) const { _mm512_storeu_ps(p, v); }
+  // In-register transpose of the kLanes x kLanes matrix whose rows are r[0..kLanes).
+  static inline void transpose(Vec* r) {
+    __m512 t[16], u[16];
+    for (int i = 0; i < 16; i += 2) {
+      t[i] = _mm512_unpacklo_ps(r[i].v, r[i + 1].v);  // per 128-bit lane k: r_i[4k], r_i+1[4k], r_i[4k+1], r_i+1[4k+1]
+      t[i + 1] = _mm512_unpackhi_ps(r[i].v, r[i + 1].v);
+    }
+    for (int i = 0; i < 16; i += 4) {  // u[i + m], lane k: column 4k + m of rows i..i+3
+      u[i] = _mm512_castpd_ps(_mm512_unpacklo_pd(_mm512_castps_pd(t[i]), _mm512_castps_pd(t[i + 2])));
+      u[i + 1] = _mm512_castpd_ps(_mm512_unpackhi_pd(_mm512_castps_pd(t[i]), _mm512_castps_pd(t[i + 2])));
+      u[i + 2] = _mm512_castpd_ps(_mm512_unpacklo_pd(_mm512_castps_pd(t[i + 1]), _mm512_castps_pd(t[i + 3])));
+      u[i + 3] = _mm512_castpd_ps(_mm512_unpackhi_pd(_mm512_castps_pd(t[i + 1]), _mm512_castps_pd(t[i + 3])));
+    }
+    for (int m = 0; m < 4; ++m) {  // lanes 0, 2 (0x88) or 1, 3 (0xdd) of each operand
+      t[m] = _mm512_shuffle_f32x4(u[m], u[4 + m], 0x88);
+      t[4 + m] = _mm512_shuffle_f32x4(u[m], u[4 + m], 0xdd);
+      t[8 + m] = _mm512_shuffle_f32x4(u[8 + m], u[12 + m], 0x88);
+      t[12 + m] = _mm512_shuffle_f32x4(u[8 + m], u[12 + m], 0xdd);
+    }
+    for (int m = 0; m < 4; ++m) {
+      r[m].v = _mm512_shuffle_f32x4(t[m], t[8 + m], 0x88);
+      r[8 + m].v = _mm512_shuffle_f32x4(t[m], t[8 + m], 0xdd);
+      r[4 + m].v = _mm512_shuffle_f32x4(t[4 + m], t[12 + m], 0x88);
+      r[12 + m].v = _mm512_shuffle_f32x4(t[4 + m], t[12 + m], 0xdd);
+    }
+  }
   inline float sum() const {
     const __m256 lo = _mm512_castps512_ps256(v);
     const __m256 hi = _mm256_castpd_ps(_mm512_extractf64x4_pd(_mm512_castps_pd(v), 1));
@@ -69,6 +98,25 @@ struct Vec {
   friend inline Vec operator-(Vec a, Vec b) { return {_mm256_sub_ps(a.v, b.v)}; }
   friend inline Vec operator*(Vec a, Vec b) { return {_mm256_mul_ps(a.v, b.v)}; }
   friend inline Vec fmadd(Vec a, Vec b, Vec c) { return {_mm256_fmadd_ps(a.v, b.v, c.v)}; }
+  static inline Vec loadu(const float* p) { return {_mm256_loadu_ps(p)}; }
+  inline void storeu(float* p) const { _mm256_storeu_ps(p, v); }
+  static inline void transpose(Vec* r) {
+    __m256 t[8], u[8];
+    for (int i = 0; i < 8; i += 2) {
+      t[i] = _mm256_unpacklo_ps(r[i].v, r[i + 1].v);
+      t[i + 1] = _mm256_unpackhi_ps(r[i].v, r[i + 1].v);
+    }
+    for (int i = 0; i < 8; i += 4) {  // u[i + m], 128-bit lane k: column 4k + m of rows i..i+3
+      u[i] = _mm256_castpd_ps(_mm256_unpacklo_pd(_mm256_castps_pd(t[i]), _mm256_castps_pd(t[i + 2])));
+      u[i + 1] = _mm256_castpd_ps(_mm256_unpackhi_pd(_mm256_castps_pd(t[i]), _mm256_castps_pd(t[i + 2])));
+      u[i + 2] = _mm256_castpd_ps(_mm256_unpacklo_pd(_mm256_castps_pd(t[i + 1]), _mm256_castps_pd(t[i + 3])));
+      u[i + 3] = _mm256_castpd_ps(_mm256_unpackhi_pd(_mm256_castps_pd(t[i + 1]), _mm256_castps_pd(t[i + 3])));
+    }
+    for (int m = 0; m < 4; ++m) {
+      r[m].v = _mm256_permute2f128_ps(u[m], u[4 + m], 0x20);
+      r[4 + m].v = _mm256_permute2f128_ps(u[m], u[4 + m], 0x31);
+    }
+  }
   inline float sum() const {
     const __m128 s4 = _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps(v, 1));
     const __m128 s2 = _mm_add_ps(s4, _mm_movehl_ps(s4, s4));
@@ -114,6 +162,16 @@ struct Vec {
   friend inline Vec fmadd(Vec a, Vec b, Vec c) {
     for (int k = 0; k < kLanes; ++k) c.v[k] += a.v[k] * b.v[k];
     return c;
+  }
+  static inline Vec loadu(const float* p) { return load(p, kLanes); }
+  inline void storeu(float* p) const { store(p, kLanes); }
+  static inline void transpose(Vec* r) {
+    for (int i = 0; i < kLanes; ++i)
+      for (int k = i + 1; k < kLanes; ++k) {
+        const float x = r[i].v[k];
+        r[i].v[k] = r[k].v[i];
+        r[k].v[i] = x;
+      }
   }
   inline float sum() const { return (v[0] + v[2]) + (v[1] + v[3]); }
 };
