@@ -1,4 +1,4 @@
-"""Every ISA copy of the vectorised float32 lookup kernels against the pure-torch reference.
+"""Every ISA copy of the vectorised float32 lookup kernels (2-D and 1-D) against the pure-torch reference.
 
 Each capability this host supports is forced in turn (raft_msf.ops.cpu_capability_scope);
 unsupported ones are skipped, so a host with AVX-512 runs all three copies.
@@ -13,6 +13,8 @@ import torch
 
 from raft_msf.ops import (
     CorrBlock,
+    CorrBlock1D,
+    corr1d_lookup,
     corr_lookup,
     cpu_capability,
     cpu_capability_scope,
@@ -137,6 +139,59 @@ def test_corr_block_training_path(isa):
     assert_close(out, ref, scale=5)
     g = torch.randn_like(out)
     for a, b in zip(torch.autograd.grad(out, [f1, f2, coords], g), torch.autograd.grad(ref, [f1, f2, coords], g)):
+        assert_close(a, b, scale=20)
+
+
+# (B, C, H, W1, W2, levels, spread, radius): tile tails (H*W1 not a multiple of the tile or
+# of 16), K > 16 lanes (radius 9), radius 0, windows mostly outside, size-1 levels.
+CASES_1D = [
+    (2, 5, 3, 23, 40, 3, 4.0, 4),
+    (1, 4, 7, 19, 64, 4, 2.0, 9),
+    (1, 3, 2, 5, 8, 2, 1.0, 0),
+    (2, 3, 3, 9, 12, 2, 30.0, 2),
+    (1, 4, 1, 7, 8, 4, 1.0, 3),
+]
+
+
+def _case_1d(b, c, h, w1, w2, levels, spread, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    f1 = torch.randn(b, c, h, w1, generator=g)
+    f2 = torch.randn(b, c, h, w2, generator=g)
+    pyramid = reference.corr1d_pyramid(f1, f2, levels)
+    x = torch.arange(w1, dtype=torch.float32).view(1, 1, 1, w1) * (w2 / w1)
+    coords = (x + spread * torch.randn(b, 1, h, w1, generator=g)).expand(b, 1, h, w1).contiguous()
+    return f1, f2, pyramid, coords
+
+
+@pytest.mark.parametrize("case", CASES_1D, ids=lambda c: "B{}C{}_{}x{}_to_{}_L{}_s{}_r{}".format(*c))
+def test_corr1d_matches_reference(isa, case):
+    *shape, radius = case
+    _, _, pyramid, coords = _case_1d(*shape)
+    coords[0, 0, 0, :3] = torch.tensor([float("nan"), float("inf"), -1e30])
+    out = corr1d_lookup(pyramid, coords, radius)
+    ref = reference.corr1d_lookup(pyramid, coords, radius)
+    assert torch.isfinite(out).all()
+    assert_close(out, ref, scale=5)
+    assert (out[0, :, 0, :3] == 0).all()
+
+
+def test_corr1d_deterministic_and_thread_independent(isa, num_threads):
+    f1, f2, pyramid, coords = _case_1d(2, 4, 5, 37, 48, 3, 3.0)
+    a, b = corr1d_lookup(pyramid, coords, 3), corr1d_lookup(pyramid, coords, 3)
+    torch.set_num_threads(1)
+    c = corr1d_lookup(pyramid, coords, 3)
+    assert torch.equal(a, b) and torch.equal(a, c)
+
+
+def test_corr_block_1d_training_path(isa):
+    f1, f2, _, coords = _case_1d(1, 8, 4, 21, 24, 3, 2.0)
+    f1.requires_grad_()
+    f2.requires_grad_()
+    out = CorrBlock1D(f1, f2, 3, 2)(coords)
+    ref = reference.corr1d_lookup(reference.corr1d_pyramid(f1, f2, 3), coords, 2)
+    assert_close(out, ref, scale=5)
+    g = torch.randn_like(out)
+    for a, b in zip(torch.autograd.grad(out, [f1, f2], g), torch.autograd.grad(ref, [f1, f2], g)):
         assert_close(a, b, scale=20)
 
 

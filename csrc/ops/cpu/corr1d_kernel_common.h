@@ -61,17 +61,15 @@ inline acc_t window_coords_grad(const in_t* G, int64_t G_stride, const acc_t* v,
   return s;
 }
 
-// Adds the lattice gradient g[i] (level l, origin x0, lattice points [lo, hi)) to the level-0
-// row `row0` through the adjoint of the pooling chain: level-l point q is the mean of the
-// level-0 points [q 2^l, (q + 1) 2^l), each of which gets g / 2^l.
-template <typename acc_t, typename scalar_t>
-inline void unpool_lattice_add(const acc_t* g, int64_t x0, int64_t lo, int64_t hi, int64_t level, scalar_t* row0) {
+// Adjoint of the pooling chain for one query row: level-l entry q is the mean of the level-0
+// entries [q 2^l, (q + 1) 2^l), so each of them gets src[q] / 2^l (added to row0).
+template <typename scalar_t>
+inline void unpool_row_add(const scalar_t* src, int64_t w, int64_t level, scalar_t* row0) {
   const int64_t s = int64_t(1) << level;
-  const acc_t inv = acc_t(1) / static_cast<acc_t>(s);
-  for (int64_t i = lo; i < hi; ++i) {
-    if (g[i] == 0) continue;
-    const scalar_t v = static_cast<scalar_t>(g[i] * inv);
-    scalar_t* d = row0 + (x0 + i) * s;
+  const scalar_t inv = scalar_t(1) / static_cast<scalar_t>(s);
+  for (int64_t q = 0; q < w; ++q) {
+    const scalar_t v = src[q] * inv;
+    scalar_t* d = row0 + q * s;
     for (int64_t k = 0; k < s; ++k) d[k] += v;
   }
 }

@@ -2,7 +2,8 @@
 //
 // Parallel over the B*H*W1 query pixels: each query owns its pyramid rows, its output column
 // and its coords gradient, so there are no atomics and the results do not depend on the thread
-// count. Each level reads its K+1 lattice points once (corr1d_kernel_common.h).
+// count. Each level reads its K+1 lattice points once (corr1d_kernel_common.h). float32 runs
+// the vectorised forward of isa/corr1d_lookup_isa.h in the copy of the active ISA.
 #include <ATen/ATen.h>
 #include <ATen/Dispatch.h>
 #include <ATen/OpMathType.h>
@@ -15,9 +16,55 @@
 
 #include "checks.h"
 #include "corr1d_kernel_common.h"
+#include "isa/corr1d_lookup_isa.h"
+#include "isa/cpu_capability.h"
 
 namespace raft_msf {
+
+namespace isa {
+
 namespace {
+// The widest vector of any ISA copy (AVX-512: 16 floats): buffer rows and blocks are whole ones.
+constexpr int64_t kMaxLanes = 16;
+// A tile's buffer kept within ~32 KiB (L1); at most 64 queries per tile.
+constexpr int64_t kBufferFloats = 8192, kMaxTile = 64;
+int64_t round_up(int64_t x, int64_t m) { return (x + m - 1) / m * m; }
+}  // namespace
+
+int64_t lookup1d_query_stride(int64_t radius) { return round_up(2 * radius + 1, kMaxLanes); }
+
+int64_t lookup1d_tile_size(int64_t radius) {
+  return std::max<int64_t>(1, std::min<int64_t>(kMaxTile, kBufferFloats / lookup1d_query_stride(radius)));
+}
+
+int64_t lookup1d_buffer_rows(const Lookup1DProblem& p) { return round_up(p.tile, kMaxLanes); }
+
+int64_t lookup1d_scratch_floats(const Lookup1DProblem& p) {
+  return (lookup1d_buffer_rows(p) + 1) * lookup1d_query_stride(p.radius);  // the buffer, then the channel table
+}
+
+int64_t lookup1d_num_tiles(const Lookup1DProblem& p) { return p.batch * ((p.hw1 + p.tile - 1) / p.tile); }
+
+}  // namespace isa
+
+namespace {
+
+void lookup1d_forward_f32(const isa::Lookup1DProblem& p) {
+  const int64_t scratch = isa::lookup1d_scratch_floats(p);
+  at::parallel_for(0, isa::lookup1d_num_tiles(p), 1, [&](int64_t begin, int64_t end) {
+    std::vector<float> buf(static_cast<size_t>(scratch));
+    switch (isa::active_capability()) {
+#if defined(RAFT_MSF_X86_ISA_KERNELS)
+      case isa::Capability::avx512:
+        return isa::avx512::lookup1d_forward(p, begin, end, buf.data());
+      case isa::Capability::avx2:
+        return isa::avx2::lookup1d_forward(p, begin, end, buf.data());
+#endif
+      default:
+        return isa::baseline::lookup1d_forward(p, begin, end, buf.data());
+    }
+  });
+}
 
 void check_lookup_args(at::TensorList pyramid, const at::Tensor& coords, int64_t radius) {
   RAFT_MSF_CHECK_DIM(coords, 4, "coords", "(B, 1 or 2, H, W1)");
@@ -44,7 +91,7 @@ at::Tensor corr1d_lookup_cpu(at::TensorList pyramid, const at::Tensor& coords_in
   const int64_t B = coords_in.size(0), CC = coords_in.size(1), H = coords_in.size(2), W1 = coords_in.size(3);
   const int64_t L = static_cast<int64_t>(pyramid.size());
   const int64_t K = 2 * radius + 1, K1 = K + 1, HW1 = H * W1, N = B * HW1;
-  at::Tensor out = at::empty({B, L * K, H, W1}, coords_in.options());
+  at::Tensor out = corr::empty_big({B, L * K, H, W1}, coords_in.options());
   if (out.numel() == 0) return out;
   const at::Tensor coords = coords_in.contiguous();
   std::vector<at::Tensor> levels;
@@ -52,6 +99,23 @@ at::Tensor corr1d_lookup_cpu(at::TensorList pyramid, const at::Tensor& coords_in
   for (const auto& t : pyramid) {
     levels.push_back(t.contiguous());
     ws.push_back(t.size(1));
+  }
+  if (coords.scalar_type() == at::kFloat) {
+    std::vector<const float*> lp;
+    for (auto& t : levels) lp.push_back(t.const_data_ptr<float>());
+    isa::Lookup1DProblem p{};
+    p.levels = lp.data();
+    p.ws = ws.data();
+    p.num_levels = L;
+    p.coords = coords.const_data_ptr<float>();
+    p.cc = CC;
+    p.batch = B;
+    p.hw1 = HW1;
+    p.radius = radius;
+    p.tile = isa::lookup1d_tile_size(radius);
+    p.out = out.mutable_data_ptr<float>();
+    lookup1d_forward_f32(p);
+    return out;
   }
   AT_DISPATCH_FLOATING_TYPES(coords.scalar_type(), "corr1d_lookup_cpu", [&] {
     using acc_t = at::opmath_type<scalar_t>;

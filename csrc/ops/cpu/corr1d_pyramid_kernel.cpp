@@ -144,16 +144,7 @@ std::tuple<at::Tensor, at::Tensor> corr1d_pyramid_backward_cpu(const c10::List<s
       std::memset(tile, 0, sizeof(scalar_t) * W1 * W2);
       for (int64_t l = 0; l < num_levels; ++l) {
         if (!gp[l]) continue;
-        const int64_t s = int64_t(1) << l, w = ws[l];
-        const scalar_t inv = scalar_t(1) / static_cast<scalar_t>(s);
-        for (int64_t x = 0; x < W1; ++x) {
-          const scalar_t* src = gp[l] + (bh * W1 + x) * w;
-          scalar_t* dst = tile + x * W2;
-          for (int64_t q = 0; q < w; ++q) {
-            const scalar_t v = src[q] * inv;
-            for (int64_t k = 0; k < s; ++k) dst[q * s + k] += v;
-          }
-        }
+        for (int64_t x = 0; x < W1; ++x) corr1d::unpool_row_add(gp[l] + (bh * W1 + x) * ws[l], ws[l], l, tile + x * W2);
       }
     };
     row_tile_backward<scalar_t>(fmap1, fmap2, grad1, grad2, B, H, W1, W2, scale, need1, need2, fill);
@@ -208,26 +199,42 @@ std::tuple<at::Tensor, at::Tensor> corr1d::block_backward(at::TensorList grads, 
       cs.push_back({coords_list[t].stride(0), coords_list[t].stride(1), coords_list[t].stride(2),
                     coords_list[t].stride(3)});
     }
+    // Per image row: each lookup's lattice gradients are summed in a (W1, W2 >> l) tile per
+    // level (lookup-major, then level, then query: a level's K gradient channels are read as
+    // K sequential streams), and each coarser level tile is un-pooled into the level-0 tile
+    // once at the end (not once per lookup and query). The summation order is fixed by the
+    // loops, never by the threads.
+    int64_t coarse = 0;
+    for (int64_t l = 1; l < L; ++l) coarse += W1 * (W2 >> l);
     auto fill = [&](int64_t bh, scalar_t* tile) {
       std::memset(tile, 0, sizeof(scalar_t) * W1 * W2);
+      std::vector<scalar_t> coarse_tiles(static_cast<size_t>(coarse));
+      std::vector<scalar_t*> level_tile(L);
+      level_tile[0] = tile;
+      for (int64_t l = 1, off = 0; l < L; off += W1 * (W2 >> l), ++l) level_tile[l] = coarse_tiles.data() + off;
       const int64_t b = bh / H, h = bh - b * H;
       std::vector<acc_t> g(K1);
-      for (int64_t x1 = 0; x1 < W1; ++x1) {
-        scalar_t* row0 = tile + x1 * W2;
-        for (int64_t t = 0; t < T; ++t) {
-          const acc_t x = static_cast<acc_t>(cp[t][b * cs[t][0] + h * cs[t][2] + x1 * cs[t][3]]);
-          const scalar_t* G = gp[t] + b * gs[t][0] + h * gs[t][2] + x1 * gs[t][3];
-          for (int64_t l = 0; l < L; ++l) {
-            const int64_t w = W2 >> l;
-            const acc_t inv = acc_t(1) / static_cast<acc_t>(int64_t(1) << l);
+      for (int64_t t = 0; t < T; ++t) {
+        const scalar_t* crow = cp[t] + b * cs[t][0] + h * cs[t][2];
+        const scalar_t* grow = gp[t] + b * gs[t][0] + h * gs[t][2];
+        for (int64_t l = 0; l < L; ++l) {
+          const int64_t w = W2 >> l;
+          const acc_t inv = acc_t(1) / static_cast<acc_t>(int64_t(1) << l);
+          for (int64_t x1 = 0; x1 < W1; ++x1) {
+            const acc_t x = static_cast<acc_t>(crow[x1 * cs[t][3]]);
             const auto win = corr1d::make_window<acc_t>(x * inv, w, radius);
             if (!win.active) continue;
-            if (!corr1d::scatter_window(G + l * K * gs[t][1], gs[t][1], win, K, g.data())) continue;
+            if (!corr1d::scatter_window(grow + x1 * gs[t][3] + l * K * gs[t][1], gs[t][1], win, K, g.data())) continue;
             int64_t lo, hi;
             corr::lattice_range(win.x0, w, K1, lo, hi);
-            corr1d::unpool_lattice_add(g.data(), win.x0, lo, hi, l, row0);
+            scalar_t* dst = level_tile[l] + x1 * w + win.x0;
+            for (int64_t i = lo; i < hi; ++i) dst[i] += static_cast<scalar_t>(g[i]);
           }
         }
+      }
+      for (int64_t l = 1; l < L; ++l) {
+        const int64_t w = W2 >> l;
+        for (int64_t x1 = 0; x1 < W1; ++x1) corr1d::unpool_row_add(level_tile[l] + x1 * w, w, l, tile + x1 * W2);
       }
     };
     row_tile_backward<scalar_t>(fmap1, fmap2, grad1, grad2, B, H, W1, W2, scale, need1, need2, fill);

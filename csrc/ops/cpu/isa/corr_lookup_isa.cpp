@@ -15,6 +15,7 @@
 #include <new>
 
 #include "ops/cpu/isa/corr_lookup_isa.h"
+#include "ops/cpu/isa/tile_transpose.h"
 #include "ops/cpu/isa/vec.h"
 
 #ifndef RAFT_MSF_ISA_NS
@@ -141,40 +142,6 @@ inline void channel_table(int64_t K, int64_t S, int64_t off, int64_t QS, int32_t
   for (int64_t pos = 0; pos < QS; ++pos) {
     const int64_t b = pos / S, a = pos - b * S - off;
     chan[pos] = (b < K && a >= 0 && a < K) ? static_cast<int32_t>(a * K + b) : -1;
-  }
-}
-
-// Per-query rows -> channel-major output: dst[chan[pos] * hw1 + q] = buf[q * QS + pos] for the
-// tile's nq queries, kLanes x kLanes blocks transposed in registers.
-inline void buffer_to_channels(const float* buf, int64_t QS, int64_t npos, const int32_t* chan, int64_t nq,
-                               float* dst, int64_t hw1) {
-  Vec r[kLanes];
-  for (int64_t q0 = 0; q0 < nq; q0 += kLanes) {
-    const int n = static_cast<int>(min64(kLanes, nq - q0));
-    for (int64_t blk = 0; blk < npos; blk += kLanes) {
-      for (int m = 0; m < kLanes; ++m) r[m] = Vec::loadu(buf + (q0 + m) * QS + blk);
-      Vec::transpose(r);
-      const int mmax = static_cast<int>(min64(kLanes, npos - blk));
-      for (int m = 0; m < mmax; ++m)
-        if (chan[blk + m] >= 0) r[m].store(dst + chan[blk + m] * hw1 + q0, n);
-    }
-  }
-}
-
-// Channel-major gradient -> per-query rows (the inverse; padding positions read as zero).
-inline void channels_to_buffer(const float* src, int64_t hw1, const int32_t* chan, int64_t npos, int64_t nq,
-                               float* buf, int64_t QS) {
-  Vec r[kLanes];
-  for (int64_t q0 = 0; q0 < nq; q0 += kLanes) {
-    const int n = static_cast<int>(min64(kLanes, nq - q0));
-    for (int64_t blk = 0; blk < npos; blk += kLanes) {
-      for (int m = 0; m < kLanes; ++m) {
-        const int32_t c = blk + m < npos ? chan[blk + m] : -1;
-        r[m] = c >= 0 ? Vec::load(src + c * hw1 + q0, n) : Vec::zero();
-      }
-      Vec::transpose(r);
-      for (int m = 0; m < kLanes; ++m) r[m].storeu(buf + (q0 + m) * QS + blk);
-    }
   }
 }
 
