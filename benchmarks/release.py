@@ -3,8 +3,10 @@
 ``release_formulation()`` makes a RAFTMSF call run what the release runs: RAFT's CorrBlock
 (matmul volume / sqrt(C), avg_pool2d pyramid, grid_sample lookups with RAFT's meshgrid delta),
 the pure-torch warps (raft_msf.ops.reference_mode) and RAFT's SepConvGRU (separate z, r, q
-convs, (1 - z) h + z q), float32, contiguous. Everything else (encoders, heads, upsampling) is
-the same module code on both sides.
+convs, (1 - z) h + z q), RAFT's convex upsampling (a broadcast product summed over the 9
+neighbours, one call for the disparity and one for the scene flow), the losses' point norms
+as ``Tensor.norm(p=2, dim=1)`` (Self-Mono-SF), float32, contiguous. Everything else (encoders,
+heads) is the same module code on both sides.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ from unittest import mock
 import torch
 import torch.nn.functional as F
 
+from raft_msf.losses import scene_flow as scene_flow_loss_module
 from raft_msf.model import raft_msf as raft_msf_model
 from raft_msf.model.update import SepConvGRU
 from raft_msf.ops import reference_mode
@@ -61,9 +64,32 @@ def release_gru_forward(gru: SepConvGRU, h, x):
     return h
 
 
+def raft_upsample(x, mask, factor=8, padding="zeros"):
+    """RAFT core/raft.py upsample_flow (without its factor 8 on flow), with the model's padding."""
+    b, c, h, w = x.shape
+    weights = torch.softmax(mask.view(b, 1, 9, factor, factor, h, w), dim=2)
+    if padding == "replicate":
+        patches = F.unfold(F.pad(x, (1, 1, 1, 1), mode="replicate"), kernel_size=3)
+    else:
+        patches = F.unfold(x, kernel_size=3, padding=1)
+    up = torch.sum(weights * patches.view(b, c, 9, 1, 1, h, w), dim=2)
+    return up.permute(0, 1, 4, 2, 5, 3).reshape(b, c, factor * h, factor * w)
+
+
+def release_upsample(x, mask, factor=8, padding="zeros"):
+    """The release's two upsampling calls (disparity, then scene flow) for the model's one."""
+    return torch.cat([raft_upsample(x[:, :1], mask, factor, padding), raft_upsample(x[:, 1:], mask, factor, padding)], 1)
+
+
+def release_norm(x):
+    return x.norm(p=2, dim=1, keepdim=True)
+
+
 @contextlib.contextmanager
 def release_formulation() -> Iterator[None]:
-    """Run RAFTMSF calls in the release's formulation (see the module docstring)."""
+    """Run RAFTMSF calls (and the self-supervised loss) in the release's formulation (module docstring)."""
     with reference_mode(True), mock.patch.object(raft_msf_model, "CorrBlock", RAFTCorrBlock), \
-            mock.patch.object(SepConvGRU, "forward", release_gru_forward):
+            mock.patch.object(SepConvGRU, "forward", release_gru_forward), \
+            mock.patch.object(raft_msf_model, "convex_upsample", release_upsample), \
+            mock.patch.object(scene_flow_loss_module, "channel_norm", release_norm):
         yield

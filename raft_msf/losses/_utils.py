@@ -1,4 +1,4 @@
-"""Argument checks and the masked mean shared by the loss terms."""
+"""Argument checks, the masked mean and the channel norm shared by the loss terms."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ from typing import Optional
 import torch
 from torch import Tensor
 
-__all__ = ["check_map", "check_same_shape", "check_mask", "masked_mean"]
+__all__ = ["check_map", "check_same_shape", "check_mask", "masked_mean", "channel_norm"]
 
 
 def check_map(tensor: Tensor, name: str, channels: Optional[int] = None) -> None:
@@ -51,3 +51,18 @@ def masked_mean(values: Tensor, mask: Tensor) -> Tensor:
     selected = torch.where(mask, values, torch.zeros_like(values))
     count = mask.sum().clamp(min=1).to(values.dtype)  # clamp: empty mask -> 0 / 1
     return selected.sum() / count
+
+
+def channel_norm(x: Tensor) -> Tensor:
+    """Euclidean norm over the channels: (B, C, H, W) -> (B, 1, H, W).
+
+    The value and gradient of ``x.norm(p=2, dim=1, keepdim=True)`` up to float rounding, a zero
+    gradient where the norm is 0 included, written as the root of a channel sum of squares:
+    torch's norm reduction over a strided dim 1 is about 200x slower on CPU (torch 2.13, 2
+    threads, a (2, 3, 256, 832) map: 78 ms against 0.4 ms; benchmarks/README.md).
+    """
+    squares = (x * x).sum(dim=1, keepdim=True)
+    positive = squares > 0
+    # the inner where keeps sqrt's infinite derivative at 0 out of the graph
+    root = torch.where(positive, squares, torch.ones_like(squares)).sqrt()
+    return torch.where(positive, root, torch.zeros_like(squares))

@@ -34,7 +34,7 @@ from torch import Tensor, nn
 
 from .. import ops
 from ..geometry import KITTI_BASELINE_M, check_intrinsics, disp_after_scene_flow
-from ._utils import check_map, check_same_shape, masked_mean
+from ._utils import channel_norm, check_map, check_same_shape, masked_mean
 from .selfsup import DEFAULT_GAMMA, LossOutput, balance_by_max, sequence_weights
 
 __all__ = ["ROBUST_FLOW_EPS", "ROBUST_FLOW_EXPONENT", "FinetuneTargets", "robust_flow_penalty", "SemiSupFinetuneLoss"]
@@ -84,7 +84,7 @@ def robust_flow_penalty(flow: Tensor, flow_gt: Tensor) -> Tensor:
     """
     check_map(flow, "flow", channels=2)
     check_same_shape(flow, flow_gt, "flow", "flow_gt")
-    return ((flow - flow_gt).norm(p=2, dim=1, keepdim=True) + ROBUST_FLOW_EPS) ** ROBUST_FLOW_EXPONENT
+    return (channel_norm(flow - flow_gt) + ROBUST_FLOW_EPS) ** ROBUST_FLOW_EXPONENT
 
 
 def _to_size(t: Tensor, height: int, width: int) -> Tensor:

@@ -40,7 +40,7 @@ from torch import Tensor
 
 from .. import ops
 from ..geometry import KITTI_BASELINE_M, backproject, check_intrinsics, disp_to_depth
-from ._utils import check_map, check_mask, check_same_shape, masked_mean
+from ._utils import channel_norm, check_map, check_mask, check_same_shape, masked_mean
 from .occlusion import disocclusion_mask
 from .photometric import DEFAULT_SSIM_WEIGHT, Photometric, photometric_distance
 from .smoothness import DEFAULT_SMOOTH_BETA, edge_aware_smoothness_map
@@ -79,11 +79,11 @@ def _one_direction(
     img_warp, points_warp, sf_warp = samples.split([img_tgt.shape[1], 3, 3], dim=1)
     mask_src = mask_src & inside.bool()
     image = masked_mean(photometric_distance(img_src, img_warp, ssim_weight, photometric), mask_src)
-    norm_src = points_src.norm(p=2, dim=1, keepdim=True) + POINT_NORM_EPS
-    point_error = (points_src + sf_src - points_warp).norm(p=2, dim=1, keepdim=True) / norm_src
+    norm_src = channel_norm(points_src) + POINT_NORM_EPS
+    point_error = channel_norm(points_src + sf_src - points_warp) / norm_src
     points = masked_mean(point_error, mask_src)
     smoothness = (edge_aware_smoothness_map(sf_src, img_src, smooth_beta) / norm_src).mean()
-    consistency = masked_mean((sf_src + sf_warp).norm(p=2, dim=1, keepdim=True) / norm_src, mask_src)
+    consistency = masked_mean(channel_norm(sf_src + sf_warp) / norm_src, mask_src)
     return image, points, smoothness, consistency
 
 

@@ -293,8 +293,9 @@ class RAFTMSF(nn.Module):
             with record_function("raft_msf.upsample"):
                 mask = mask.float()
                 pad = cfg.upsample_padding
-                disp_up = convex_upsample(self._disp_fraction(disp_logit), mask, DOWNSAMPLE, pad)
-                sf_up = convex_upsample(sf, mask, DOWNSAMPLE, pad)
+                # one call for both maps (the mask is shared; channels are upsampled independently)
+                up = convex_upsample(torch.cat([self._disp_fraction(disp_logit), sf], dim=1), mask, DOWNSAMPLE, pad)
+                disp_up, sf_up = up.split([1, 3], dim=1)
                 flow_up = project_scene_flow(disp_up, sf_up, K, cfg.baseline)[1]
             disps.append(disp_up)
             sfs.append(sf_up)

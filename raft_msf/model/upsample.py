@@ -56,13 +56,17 @@ def convex_upsample(x: Tensor, mask: Tensor, factor: int = 8, padding: UpsampleP
         raise ValueError(f"mask must have shape {(b, expected, h, w)} for x of shape {tuple(x.shape)}, got {tuple(mask.shape)}")
     if padding not in UPSAMPLE_PADDINGS:
         raise ValueError(f"padding must be one of {UPSAMPLE_PADDINGS}, got {padding!r}")
-    weights = torch.softmax(mask.view(b, 1, 9, factor, factor, h, w), dim=2)
+    ff, hw = factor * factor, h * w
+    weights = torch.softmax(mask.view(b, 9, ff, hw), dim=1)
     if padding == "replicate":
         patches = F.unfold(F.pad(x, (1, 1, 1, 1), mode="replicate"), kernel_size=3)
     else:
         patches = F.unfold(x, kernel_size=3, padding=1)
-    up = (weights * patches.view(b, c, 9, 1, 1, h, w)).sum(dim=2)  # (B, C, f, f, h, w)
-    return up.permute(0, 1, 4, 2, 5, 3).reshape(b, c, factor * h, factor * w)
+    # A contraction over the 9 neighbours (einsum -> batched matmul): RAFT's broadcast product
+    # of (B, 1, 9, f, f, h, w) and (B, C, 9, 1, 1, h, w) summed over dim 2 gives the same values
+    # but is ~3.5x slower forward + backward for C = 3 on CPU (benchmarks/README.md).
+    up = torch.einsum("bksp,bckp->bcsp", weights, patches.view(b, c, 9, hw))  # (B, C, f*f, h*w)
+    return up.view(b, c, factor, factor, h, w).permute(0, 1, 4, 2, 5, 3).reshape(b, c, factor * h, factor * w)
 
 
 def bilinear_mask_logits(factor: int = 8, min_weight: float = BILINEAR_MIN_WEIGHT) -> Tensor:

@@ -36,6 +36,19 @@ def test_matches_naive_loop(factor, padding):
                                naive_convex_upsample(x, mask, factor, padding))
 
 
+@pytest.mark.parametrize("padding", ["zeros", "replicate"])
+def test_gradients_match_the_naive_loop(padding):
+    torch.manual_seed(1)
+    x = torch.randn(1, 4, 2, 3, dtype=torch.float64, requires_grad=True)
+    mask = torch.randn(1, 9 * 4, 2, 3, dtype=torch.float64, requires_grad=True)
+    g = torch.randn(1, 4, 4, 6, dtype=torch.float64)
+    got = torch.autograd.grad(convex_upsample(x, mask, 2, padding), (x, mask), g)
+    want = torch.autograd.grad(naive_convex_upsample(x, mask, 2, padding), (x, mask), g)
+    for a, b in zip(got, want):
+        torch.testing.assert_close(a, b)
+    assert torch.autograd.gradcheck(lambda a, m: convex_upsample(a, m, 2, padding), (x, mask))
+
+
 def test_replicate_padding_keeps_a_constant_field_constant_to_the_border():
     # Pure ego-translation: every static point has the scene flow -T. Zero padding ramps it to
     # zero along the border (the release); replicate padding keeps it exactly, for any mask.
