@@ -62,10 +62,18 @@ def convex_upsample(x: Tensor, mask: Tensor, factor: int = 8, padding: UpsampleP
         patches = F.unfold(F.pad(x, (1, 1, 1, 1), mode="replicate"), kernel_size=3)
     else:
         patches = F.unfold(x, kernel_size=3, padding=1)
-    # A contraction over the 9 neighbours (einsum -> batched matmul): RAFT's broadcast product
-    # of (B, 1, 9, f, f, h, w) and (B, C, 9, 1, 1, h, w) summed over dim 2 gives the same values
-    # but is ~3.5x slower forward + backward for C = 3 on CPU (benchmarks/README.md).
-    up = torch.einsum("bksp,bckp->bcsp", weights, patches.view(b, c, 9, hw))  # (B, C, f*f, h*w)
+    patches = patches.view(b, c, 9, hw)
+    if torch.is_grad_enabled() and (weights.requires_grad or patches.requires_grad):
+        # A contraction over the 9 neighbours (einsum -> batched matmul) for autograd: RAFT's
+        # broadcast product of (B, 1, 9, f, f, h, w) and (B, C, 9, 1, 1, h, w) summed over dim 2
+        # gives the same values but is ~3.5x slower forward + backward (C = 3, B = 2, CPU).
+        up = torch.einsum("bksp,bckp->bcsp", weights, patches)  # (B, C, f*f, h*w)
+    else:
+        # Without autograd, 9 fused multiply-adds of (B, 1, f*f, h*w) x (B, C, 1, h*w): the
+        # einsum's batched matmul is several times slower at batch 1 (benchmarks/README.md).
+        up = weights[:, None, 0] * patches[:, :, 0, None]
+        for k in range(1, 9):
+            up.addcmul_(weights[:, None, k], patches[:, :, k, None])
     return up.view(b, c, factor, factor, h, w).permute(0, 1, 4, 2, 5, 3).reshape(b, c, factor * h, factor * w)
 
 
