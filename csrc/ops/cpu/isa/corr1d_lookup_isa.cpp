@@ -23,8 +23,6 @@ namespace {
 
 constexpr int kLanes = Vec::kLanes;
 
-inline int64_t min64(int64_t a, int64_t b) { return a < b ? a : b; }
-inline int64_t max64(int64_t a, int64_t b) { return a > b ? a : b; }
 
 // Lanes k < n of the lattice points i0 + k (each in [lo, hi) read from p[i0 + k], else 0).
 inline Vec lattice_load(const float* p, int64_t i0, int n, int64_t lo, int64_t hi, bool interior) {

@@ -16,7 +16,8 @@ namespace raft_msf {
 namespace isa {
 namespace {
 
-inline int64_t tile_min(int64_t a, int64_t b) { return a < b ? a : b; }
+inline int64_t min64(int64_t a, int64_t b) { return a < b ? a : b; }
+inline int64_t max64(int64_t a, int64_t b) { return a > b ? a : b; }
 
 // Per-query rows -> channel-major output: dst[chan[pos] * hw1 + q] = buf[q * QS + pos] for the
 // tile's nq queries, kLanes x kLanes blocks transposed in registers.
@@ -24,11 +25,11 @@ inline void buffer_to_channels(const float* buf, int64_t QS, int64_t npos, const
                                float* dst, int64_t hw1) {
   Vec r[Vec::kLanes];
   for (int64_t q0 = 0; q0 < nq; q0 += Vec::kLanes) {
-    const int n = static_cast<int>(tile_min(Vec::kLanes, nq - q0));
+    const int n = static_cast<int>(min64(Vec::kLanes, nq - q0));
     for (int64_t blk = 0; blk < npos; blk += Vec::kLanes) {
       for (int m = 0; m < Vec::kLanes; ++m) r[m] = Vec::loadu(buf + (q0 + m) * QS + blk);
       Vec::transpose(r);
-      const int mmax = static_cast<int>(tile_min(Vec::kLanes, npos - blk));
+      const int mmax = static_cast<int>(min64(Vec::kLanes, npos - blk));
       for (int m = 0; m < mmax; ++m)
         if (chan[blk + m] >= 0) r[m].store(dst + chan[blk + m] * hw1 + q0, n);
     }
@@ -40,7 +41,7 @@ inline void channels_to_buffer(const float* src, int64_t hw1, const int32_t* cha
                                float* buf, int64_t QS) {
   Vec r[Vec::kLanes];
   for (int64_t q0 = 0; q0 < nq; q0 += Vec::kLanes) {
-    const int n = static_cast<int>(tile_min(Vec::kLanes, nq - q0));
+    const int n = static_cast<int>(min64(Vec::kLanes, nq - q0));
     for (int64_t blk = 0; blk < npos; blk += Vec::kLanes) {
       for (int m = 0; m < Vec::kLanes; ++m) {
         const int32_t c = blk + m < npos ? chan[blk + m] : -1;
