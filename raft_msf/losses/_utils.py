@@ -58,8 +58,8 @@ def channel_norm(x: Tensor) -> Tensor:
 
     The value and gradient of ``x.norm(p=2, dim=1, keepdim=True)`` up to float rounding, a zero
     gradient where the norm is 0 included, written as the root of a channel sum of squares:
-    torch's norm reduction over a strided dim 1 is about 200x slower on CPU (torch 2.13, 2
-    threads, a (2, 3, 256, 832) map: 78 ms against 0.4 ms; benchmarks/README.md).
+    torch's norm reduction over a strided dim 1 is far slower on CPU (torch 2.13, 2 threads, a
+    (2, 3, 256, 832) map: 81 ms against 1.0 ms forward; ``benchmarks/model_ops.py``).
     """
     squares = (x * x).sum(dim=1, keepdim=True)
     positive = squares > 0

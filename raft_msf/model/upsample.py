@@ -66,11 +66,12 @@ def convex_upsample(x: Tensor, mask: Tensor, factor: int = 8, padding: UpsampleP
     if torch.is_grad_enabled() and (weights.requires_grad or patches.requires_grad):
         # A contraction over the 9 neighbours (einsum -> batched matmul) for autograd: RAFT's
         # broadcast product of (B, 1, 9, f, f, h, w) and (B, C, 9, 1, 1, h, w) summed over dim 2
-        # gives the same values but is ~3.5x slower forward + backward (C = 3, B = 2, CPU).
+        # gives the same values but is ~3.7x slower forward + backward at batch 2 (benchmarks/model_ops.py;
+        # at batch 1 the einsum is the slower one: benchmarks/README.md).
         up = torch.einsum("bksp,bckp->bcsp", weights, patches)  # (B, C, f*f, h*w)
     else:
         # Without autograd, 9 fused multiply-adds of (B, 1, f*f, h*w) x (B, C, 1, h*w): the
-        # einsum's batched matmul is several times slower at batch 1 (benchmarks/README.md).
+        # einsum's batched matmul is slower at batch 1 (benchmarks/model_ops.py).
         up = weights[:, None, 0] * patches[:, :, 0, None]
         for k in range(1, 9):
             up.addcmul_(weights[:, None, k], patches[:, :, k, None])

@@ -59,6 +59,18 @@ def test_benchmark_quick_runs(tmp_path):
     assert (tmp_path / "r.json").is_file()
 
 
+@pytest.mark.slow
+def test_model_ops_benchmark_quick_runs(tmp_path):
+    root = Path(raft_msf.__file__).resolve().parents[1]
+    res = subprocess.run(
+        [sys.executable, str(root / "benchmarks" / "model_ops.py"), "--quick", "--out", str(tmp_path / "m.json")],
+        capture_output=True, text=True, timeout=300, cwd=root,
+    )
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert "channel_norm" in res.stdout and "convex_upsample" in res.stdout and "at most" in res.stdout
+    assert (tmp_path / "m.json").is_file()
+
+
 def test_wheel_metadata_pins_the_torch_the_kernels_were_built_against():
     """pip install . must not resolve another torch than the build's (issue: a CUDA torch 2.14 for a
     2.13+cpu build); the metadata provider pins the build environment's torch exactly."""

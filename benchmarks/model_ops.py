@@ -1,0 +1,121 @@
+"""The model-level pieces this project writes differently from the release, timed side by side.
+
+Usage: python benchmarks/model_ops.py [--quick] [--out PATH]
+
+Cases (float32, each pair checked for agreement before timing; medians of blocked_autorange):
+  * point norm of a (2, 3, H, W) map: ``raft_msf.losses._utils.channel_norm`` vs the release's
+    ``Tensor.norm(p=2, dim=1, keepdim=True)``, forward and forward + backward;
+  * convex upsampling of a (B, 4, h, w) map (disparity + scene flow) with a (B, 576, h, w) mask:
+    ``raft_msf.model.convex_upsample`` vs the release's two RAFT-style calls
+    (``benchmarks/release.py``), without autograd (inference) and forward + backward, B = 1 and 2;
+  * the convolution share of one release-formulation inference call of the release-size model
+    (10 iterations, torch.profiler): total / convolution time bounds any float32 speed-up that
+    leaves the (shared) convolutions as they are.
+Sizes: the paper's 256x832 (1/8 grid 32x104); ``--quick``: 64x192, the small model, 2 iterations.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import common  # noqa: E402
+from release import release_formulation, release_norm, release_upsample  # noqa: E402
+
+from raft_msf.losses._utils import channel_norm  # noqa: E402
+from raft_msf.model import RAFTMSF, convex_upsample, load_config  # noqa: E402
+
+
+def _ms(fn, min_run_time):
+    return common.measure(fn, min_run_time)["median_s"] * 1e3
+
+
+def norm_cases(h, w, min_run_time):
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(2, 3, h, w, generator=g, requires_grad=True)
+    torch.testing.assert_close(channel_norm(x), release_norm(x))
+    rows = []
+    for name, fn in (("channel_norm", channel_norm), ("Tensor.norm (release)", release_norm)):
+        with torch.no_grad():
+            fwd = _ms(lambda: fn(x), min_run_time)
+        both = _ms(lambda: torch.autograd.grad(fn(x).sum(), x), min_run_time)
+        rows.append({"case": f"point norm (2, 3, {h}, {w})", "impl": name, "fwd_ms": fwd, "fwd_bwd_ms": both})
+    return rows
+
+
+def upsample_cases(h8, w8, min_run_time):
+    rows = []
+    for b in (1, 2):
+        g = torch.Generator().manual_seed(b)
+        x = torch.randn(b, 4, h8, w8, generator=g, requires_grad=True)
+        mask = torch.randn(b, 576, h8, w8, generator=g, requires_grad=True)
+        ours = lambda: convex_upsample(x, mask, 8, "replicate")  # noqa: E731
+        rel = lambda: release_upsample(x, mask, 8, "replicate")  # noqa: E731
+        gout = torch.randn(b, 4, 8 * h8, 8 * w8, generator=g)
+        with torch.no_grad():
+            torch.testing.assert_close(ours(), rel(), rtol=1e-5, atol=1e-5)
+        for a, r in zip(torch.autograd.grad(ours(), (x, mask), gout), torch.autograd.grad(rel(), (x, mask), gout)):
+            torch.testing.assert_close(a, r, rtol=1e-4, atol=1e-5)
+        for name, fn in (("convex_upsample", ours), ("RAFT, 2 calls (release)", rel)):
+            with torch.no_grad():
+                fwd = _ms(fn, min_run_time)
+            both = _ms(lambda: torch.autograd.grad(fn(), (x, mask), gout), min_run_time)
+            rows.append({"case": f"convex upsampling B{b} C4 {h8}x{w8}", "impl": name, "fwd_ms": fwd, "fwd_bwd_ms": both})
+    return rows
+
+
+def conv_share(config, h, w, iters):
+    torch.manual_seed(0)
+    model = RAFTMSF.from_config(load_config(config)).eval()
+    g = torch.Generator().manual_seed(0)
+    img1, img2 = torch.rand(1, 3, h, w, generator=g), torch.rand(1, 3, h, w, generator=g)
+    f = 721.5 * w / 1242.0
+    K = torch.tensor([[[f, 0.0, (w - 1) / 2], [0.0, f, (h - 1) / 2], [0.0, 0.0, 1.0]]])
+    with release_formulation(), torch.inference_mode():
+        model(img1, img2, K, iters=iters)  # warm-up
+        t0 = time.perf_counter()
+        model(img1, img2, K, iters=iters)
+        total = time.perf_counter() - t0
+        with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) as prof:
+            t0 = time.perf_counter()
+            model(img1, img2, K, iters=iters)
+            profiled = time.perf_counter() - t0
+    conv = sum(e.self_cpu_time_total for e in prof.key_averages() if "convolution" in e.key) / 1e6
+    return {"size": [h, w], "config": config, "iters": iters, "total_s": total, "profiled_s": profiled,
+            "convolution_s": conv, "share": conv / profiled, "bound": profiled / conv}
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="64x192, the small model, 2 iterations, short timings")
+    parser.add_argument("--out", default=None, help="JSON path (default benchmarks/results/model_ops[_quick].json)")
+    args = parser.parse_args(argv)
+    h, w = (64, 192) if args.quick else (256, 832)
+    min_run_time = 0.05 if args.quick else 0.5
+    started = time.perf_counter()
+    rows = norm_cases(h, w, min_run_time) + upsample_cases(h // 8, w // 8, min_run_time)
+    share = conv_share("small" if args.quick else "raft_msf", h, w, 2 if args.quick else 10)
+    print(f"{'case':42s} {'implementation':26s} {'fwd ms':>9s} {'fwd+bwd ms':>11s}")
+    for r in rows:
+        print(f"{r['case']:42s} {r['impl']:26s} {r['fwd_ms']:9.2f} {r['fwd_bwd_ms']:11.2f}")
+    print(f"release-formulation inference {h}x{w} ({share['config']}, {share['iters']} iterations): "
+          f"{share['profiled_s']:.3f} s profiled, convolutions {share['convolution_s']:.3f} s "
+          f"({100 * share['share']:.0f} %): a float32 speed-up that keeps the convolutions is at most "
+          f"{share['bound']:.2f}x")
+    meta = common.metadata()
+    meta["wall_s"] = time.perf_counter() - started
+    out = Path(args.out) if args.out else common.ROOT / "benchmarks" / "results" / (
+        "model_ops_quick.json" if args.quick else "model_ops.json")
+    common.write_json_atomic(out, {"meta": meta, "rows": rows, "conv_share": share})
+    cpu = common.cpu_info()
+    print(f"CPU {cpu['cpu_model']} ({', '.join(cpu['isa_flags'])}), kernel copy {cpu['kernel_isa']}; threads {torch.get_num_threads()} -> {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
