@@ -63,19 +63,53 @@ def convex_upsample(x: Tensor, mask: Tensor, factor: int = 8, padding: UpsampleP
     else:
         patches = F.unfold(x, kernel_size=3, padding=1)
     patches = patches.view(b, c, 9, hw)
-    if torch.is_grad_enabled() and (weights.requires_grad or patches.requires_grad):
-        # A contraction over the 9 neighbours (einsum -> batched matmul) for autograd: RAFT's
-        # broadcast product of (B, 1, 9, f, f, h, w) and (B, C, 9, 1, 1, h, w) summed over dim 2
-        # gives the same values but is ~3.7x slower forward + backward at batch 2 (benchmarks/model_ops.py;
-        # at batch 1 the einsum is the slower one: benchmarks/README.md).
-        up = torch.einsum("bksp,bckp->bcsp", weights, patches)  # (B, C, f*f, h*w)
-    else:
-        # Without autograd, 9 fused multiply-adds of (B, 1, f*f, h*w) x (B, C, 1, h*w): the
-        # einsum's batched matmul is slower at batch 1 (benchmarks/model_ops.py).
-        up = weights[:, None, 0] * patches[:, :, 0, None]
-        for k in range(1, 9):
-            up.addcmul_(weights[:, None, k], patches[:, :, k, None])
+    up = _NeighbourMix.apply(weights, patches)  # (B, C, f*f, h*w)
     return up.view(b, c, factor, factor, h, w).permute(0, 1, 4, 2, 5, 3).reshape(b, c, factor * h, factor * w)
+
+
+def _mix(weights: Tensor, patches: Tensor) -> Tensor:
+    """sum_k weights[:, k] * patches[:, :, k]: (B, 9, S, P) x (B, C, 9, P) -> (B, C, S, P), 9 multiply-adds."""
+    up = weights[:, None, 0] * patches[:, :, 0, None]
+    for k in range(1, weights.shape[1]):
+        up.addcmul_(weights[:, None, k], patches[:, :, k, None])
+    return up
+
+
+class _NeighbourMix(torch.autograd.Function):
+    """:func:`_mix` with its adjoint written out the same way (one product and sum per neighbour).
+
+    RAFT's broadcast product of (B, 1, 9, f, f, h, w) and (B, C, 9, 1, 1, h, w) summed over dim 2,
+    and an einsum (a batched matmul of tiny matrices), give the same values but are slower
+    forward and backward (benchmarks/model_ops.py).
+    """
+
+    @staticmethod
+    def forward(ctx, weights: Tensor, patches: Tensor) -> Tensor:
+        ctx.save_for_backward(weights, patches)
+        return _mix(weights, patches)
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):
+        weights, patches = ctx.saved_tensors
+        if torch.is_grad_enabled():  # create_graph=True: the same sums as differentiable contractions
+            return (torch.einsum("bcsp,bckp->bksp", grad, patches) if ctx.needs_input_grad[0] else None,
+                    torch.einsum("bcsp,bksp->bckp", grad, weights) if ctx.needs_input_grad[1] else None)
+        grad = grad.contiguous()
+        neighbours, channels = weights.shape[1], patches.shape[1]
+        grad_weights = grad_patches = None
+        # In-place updates of the (strided) neighbour slices; no out= into them, which torch.compile
+        # cannot trace.
+        if ctx.needs_input_grad[0]:  # d/dw[:, k] = sum_c grad[:, c] * patches[:, c, k]: multiply-adds over c
+            grad_weights = torch.zeros_like(weights)
+            for k in range(neighbours):
+                for c in range(channels):
+                    grad_weights[:, k].addcmul_(grad[:, c], patches[:, c, k, None])
+        if ctx.needs_input_grad[1]:  # d/dpatches[:, :, k] = sum_s grad[:, :, s] * w[:, k, s]
+            grad_patches = torch.empty_like(patches)
+            for i in range(grad.shape[0]):  # per sample: the (C, S, P) product stays smaller
+                for k in range(neighbours):
+                    grad_patches[i, :, k].copy_((grad[i] * weights[i, None, k]).sum(dim=1))
+        return grad_weights, grad_patches
 
 
 def bilinear_mask_logits(factor: int = 8, min_weight: float = BILINEAR_MIN_WEIGHT) -> Tensor:

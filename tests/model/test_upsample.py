@@ -36,18 +36,34 @@ def test_matches_naive_loop(factor, padding):
                                naive_convex_upsample(x, mask, factor, padding))
 
 
+@pytest.mark.parametrize("batch", [1, 2])
 @pytest.mark.parametrize("padding", ["zeros", "replicate"])
-def test_gradients_match_the_naive_loop(padding):
+def test_gradients_match_the_naive_loop(padding, batch):
     torch.manual_seed(1)
-    x = torch.randn(1, 4, 2, 3, dtype=torch.float64, requires_grad=True)
-    mask = torch.randn(1, 9 * 4, 2, 3, dtype=torch.float64, requires_grad=True)
-    g = torch.randn(1, 4, 4, 6, dtype=torch.float64)
+    x = torch.randn(batch, 4, 2, 3, dtype=torch.float64, requires_grad=True)
+    mask = torch.randn(batch, 9 * 4, 2, 3, dtype=torch.float64, requires_grad=True)
+    g = torch.randn(batch, 4, 4, 6, dtype=torch.float64)
     got = torch.autograd.grad(convex_upsample(x, mask, 2, padding), (x, mask), g)
     want = torch.autograd.grad(naive_convex_upsample(x, mask, 2, padding), (x, mask), g)
     for a, b in zip(got, want):
         torch.testing.assert_close(a, b)
     assert torch.autograd.gradcheck(lambda a, m: convex_upsample(a, m, 2, padding), (x, mask))
 
+
+
+def test_gradient_to_one_input_only_and_second_derivatives():
+    torch.manual_seed(2)
+    x = torch.randn(2, 3, 2, 3, dtype=torch.float64)
+    mask = torch.randn(2, 9 * 4, 2, 3, dtype=torch.float64)
+    g = torch.randn(2, 3, 4, 6, dtype=torch.float64)
+    for wants in ((True, False), (False, True)):
+        a, m = x.clone().requires_grad_(wants[0]), mask.clone().requires_grad_(wants[1])
+        (got,) = torch.autograd.grad(convex_upsample(a, m, 2), [t for t in (a, m) if t.requires_grad], g)
+        a2, m2 = x.clone().requires_grad_(wants[0]), mask.clone().requires_grad_(wants[1])
+        (want,) = torch.autograd.grad(naive_convex_upsample(a2, m2, 2), [t for t in (a2, m2) if t.requires_grad], g)
+        torch.testing.assert_close(got, want)
+    a, m = x.clone().requires_grad_(), mask.clone().requires_grad_()
+    assert torch.autograd.gradgradcheck(lambda u, v: convex_upsample(u, v, 2), (a, m))
 
 def test_replicate_padding_keeps_a_constant_field_constant_to_the_border():
     # Pure ego-translation: every static point has the scene flow -T. Zero padding ramps it to
