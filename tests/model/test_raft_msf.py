@@ -318,3 +318,30 @@ def test_kernel_and_reference_paths_agree():
         b = model(img1, img2, K)
     for x, y in zip(a.disp + a.sf + a.flow, b.disp + b.sf + b.flow):
         torch.testing.assert_close(x, y, rtol=1e-4, atol=1e-4)
+
+
+@pytest.mark.slow
+def test_whole_model_compiles_fullgraph_and_matches_eager():
+    """torch.compile(fullgraph=True) of the whole model: no graph break (input checks, CorrBlock,
+    the update loop, the warps), for inference and for a training step with backward."""
+    img1, img2 = smooth_pair(1, H, W)
+    K = intrinsics(1, H, W)
+    model = tiny_model().eval()
+    with torch.no_grad():
+        eager = model(img1, img2, K)
+        compiled = torch.compile(model, fullgraph=True, backend="aot_eager")(img1, img2, K)
+    for x, y in zip(eager.disp + eager.sf + eager.flow, compiled.disp + compiled.sf + compiled.flow):
+        torch.testing.assert_close(y, x, rtol=1e-5, atol=1e-6)
+
+    def loss(fwd, bwd):
+        return sum(d.mean() for d in fwd.disp + bwd.disp) + sum(s.abs().mean() for s in fwd.sf + bwd.sf)
+
+    model.train()
+    twin = tiny_model().train()
+    loss(*model.forward_bidirectional(img1, img2, K)).backward()
+    step = torch.compile(twin.forward_bidirectional, fullgraph=True, backend="aot_eager")
+    loss(*step(img1, img2, K)).backward()
+    for (name, p), q in zip(model.named_parameters(), twin.parameters()):
+        assert (p.grad is None) == (q.grad is None), name
+        if p.grad is not None:
+            torch.testing.assert_close(q.grad, p.grad, rtol=1e-4, atol=1e-7, msg=name)
