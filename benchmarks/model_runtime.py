@@ -20,7 +20,11 @@ Method:
     GRU); "bf16" the same with ``mixed_precision=True`` (bf16 channels-last encoders and update
     block on CPUs with AMX-BF16 / AVX512-BF16, raft_msf.model.bf16); "release" the release's
     formulation (benchmarks/release.py: RAFT's grid_sample CorrBlock, pure-torch warps, RAFT's
-    GRU, float32, contiguous); "reference" forces raft_msf.ops.reference_mode() only.
+    GRU, float32, contiguous); "reference" forces raft_msf.ops.reference_mode() only;
+    "compiled" is the kernel path under ``torch.compile(model, fullgraph=True)`` (inductor,
+    default options; opt-in, as its first call compiles for a minute or more: ``compile_s``
+    is that call's time, and the peak RSS includes compilation; record_function labels vanish
+    in the compiled graph, so no split).
     ``registered_ops`` lists the torch.ops.raft_msf operators found.
   * Before timing, the kernel and bf16 cases run one release-formulation call in the same
     process and record the final full-resolution flow's mean end-point difference to it
@@ -88,20 +92,26 @@ def _case(args: Dict, queue) -> None:
         mode = release_formulation()
     else:
         mode = raft_msf.ops.reference_mode(args["path"] == "reference")
+    run = torch.compile(model, fullgraph=True) if args["path"] == "compiled" else model
 
-    def call():
-        with torch.inference_mode():
-            return model(img1, img2, K, iters=args["iters"])
+    def call(module=run):
+        with torch.no_grad() if args["path"] == "compiled" else torch.inference_mode():
+            return module(img1, img2, K, iters=args["iters"])
 
     check = None
-    if args["path"] in ("kernel", "bf16"):
+    compile_s = None
+    if args["path"] == "compiled":
+        t0 = time.perf_counter()
+        call()
+        compile_s = time.perf_counter() - t0
+    if args["path"] in ("kernel", "bf16", "compiled"):
         with release_formulation():
-            want = call().flow[-1]
+            want = call(model).flow[-1]
         got = call().flow[-1]
         epe = float((got - want).norm(dim=1).mean())
         magnitude = float(want.norm(dim=1).mean())
         check = {"flow_epe_vs_release_px": round(epe, 5), "flow_mean_magnitude_px": round(magnitude, 3)}
-        if args["path"] == "kernel" and not epe <= KERNEL_CHECK_RTOL * magnitude:
+        if args["path"] != "bf16" and not epe <= KERNEL_CHECK_RTOL * magnitude:
             raise AssertionError(f"kernel path disagrees with the release formulation: {check}")
 
     with mode:
@@ -114,16 +124,18 @@ def _case(args: Dict, queue) -> None:
             call()
             times.append(clock() - t0)
         peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # KiB on Linux
-        with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) as prof:
-            t0 = time.perf_counter()
-            call()
-            profiled = time.perf_counter() - t0
-    split = {}
-    for event in prof.key_averages():
-        if event.key in LABELS:
-            split[event.key] = event.cpu_time_total / 1000.0
-    split_ms = {k.split(".", 1)[1] + "_ms": round(split.get(k, 0.0), 2) for k in LABELS}
-    split_ms["correlation_ms"] = round(split_ms["corr_pyramid_ms"] + split_ms["corr_lookup_ms"], 2)
+        split_ms, profiled = None, None
+        if args["path"] != "compiled":
+            with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) as prof:
+                t0 = time.perf_counter()
+                call()
+                profiled = time.perf_counter() - t0
+            split = {}
+            for event in prof.key_averages():
+                if event.key in LABELS:
+                    split[event.key] = event.cpu_time_total / 1000.0
+            split_ms = {k.split(".", 1)[1] + "_ms": round(split.get(k, 0.0), 2) for k in LABELS}
+            split_ms["correlation_ms"] = round(split_ms["corr_pyramid_ms"] + split_ms["corr_lookup_ms"], 2)
     queue.put({
         "size": [h, w],
         "path": args["path"],
@@ -134,9 +146,10 @@ def _case(args: Dict, queue) -> None:
         "max_s": round(max(times), 4),
         "peak_rss_mib": round(peak, 1),
         "peak_rss_increase_mib": round(peak - rss_before, 1),
-        "profiled_call_s": round(profiled, 4),
+        "compile_s": None if compile_s is None else round(compile_s, 1),
+        "profiled_call_s": None if profiled is None else round(profiled, 4),
         "split_profiled": split_ms,
-        "split_share": {k: round(v / (profiled * 1000.0), 3) for k, v in split_ms.items()},
+        "split_share": None if split_ms is None else {k: round(v / (profiled * 1000.0), 3) for k, v in split_ms.items()},
         "threads": torch.get_num_threads(),
         "clock": "process_cpu" if args["cpu_time"] else "wall",
         "check_vs_release": check,
@@ -203,7 +216,7 @@ def main(argv: List[str] = None) -> int:
     parser.add_argument("--cpu-time", action="store_true", help="time with process CPU time (needs --threads 1)")
     parser.add_argument("--config", default="raft_msf", help="model preset name or config file")
     parser.add_argument("--paths", nargs="+", default=["kernel", "bf16", "release"],
-                        choices=["kernel", "bf16", "release", "reference"])
+                        choices=["kernel", "bf16", "release", "reference", "compiled"])
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "model_runtime.json")
     args = parser.parse_args(argv)
     if args.quick:
@@ -219,12 +232,14 @@ def main(argv: List[str] = None) -> int:
                     "config": args.config, "cpu_time": args.cpu_time}
             r = _run_case(case)
             results.append(r)
+            sp = r["split_profiled"]
+            split = (f"enc {sp['encoders_ms']:.0f} ms  corr {sp['correlation_ms']:.0f} ms  update {sp['update_ms']:.0f} ms"
+                     if sp else f"compile {r['compile_s']:.0f} s")
             print(f"{size[0]}x{size[1]} {path:9s} median {r['median_s']:.3f} s  peak +{r['peak_rss_increase_mib']:.0f} MiB  "
-                  f"enc {r['split_profiled']['encoders_ms']:.0f} ms  corr {r['split_profiled']['correlation_ms']:.0f} ms  "
-                  f"update {r['split_profiled']['update_ms']:.0f} ms  ({r['threads']} threads)"
+                  f"{split}  ({r['threads']} threads)"
                   + (f"  check {r['check_vs_release']}" if r["check_vs_release"] else ""), flush=True)
         by_path = {r["path"]: r["median_s"] for r in results if tuple(r["size"]) == tuple(size)}
-        for path in ("kernel", "bf16"):
+        for path in ("kernel", "bf16", "compiled"):
             if path in by_path and "release" in by_path:
                 ratio = by_path["release"] / by_path[path]
                 ratios.append({"size": list(size), "path": path, "speedup_vs_release": round(ratio, 3)})

@@ -1,5 +1,6 @@
 """The build: OpenMP really parallelises, and the loader refuses a mismatched torch."""
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -70,6 +71,23 @@ def test_model_ops_benchmark_quick_runs(tmp_path):
     assert "channel_norm" in res.stdout and "convex_upsample" in res.stdout and "at most" in res.stdout
     assert (tmp_path / "m.json").is_file()
 
+
+
+@pytest.mark.slow
+def test_model_runtime_benchmark_quick_runs_with_the_compiled_path(tmp_path):
+    """benchmarks/model_runtime.py --quick: the kernel and torch.compile'd paths are checked against the
+    release formulation before they are timed (the script fails otherwise), and the ratios are printed."""
+    root = Path(raft_msf.__file__).resolve().parents[1]
+    res = subprocess.run(
+        [sys.executable, str(root / "benchmarks" / "model_runtime.py"), "--quick", "--threads", "2",
+         "--paths", "kernel", "compiled", "release", "--out", str(tmp_path / "t.json")],
+        capture_output=True, text=True, timeout=900, cwd=root,
+    )
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert "kernel vs release formulation" in res.stdout and "compiled vs release formulation" in res.stdout
+    report = json.loads((tmp_path / "t.json").read_text())
+    compiled = [r for r in report["results"] if r["path"] == "compiled"]
+    assert len(compiled) == 1 and compiled[0]["compile_s"] > 0 and compiled[0]["check_vs_release"]
 
 def test_wheel_metadata_pins_the_torch_the_kernels_were_built_against():
     """pip install . must not resolve another torch than the build's (issue: a CUDA torch 2.14 for a
