@@ -112,7 +112,7 @@ def _case(args: Dict, queue) -> None:
         magnitude = float(want.norm(dim=1).mean())
         check = {"flow_epe_vs_release_px": round(epe, 5), "flow_mean_magnitude_px": round(magnitude, 3)}
         if args["path"] != "bf16" and not epe <= KERNEL_CHECK_RTOL * magnitude:
-            raise AssertionError(f"kernel path disagrees with the release formulation: {check}")
+            raise AssertionError(f"{args['path']} path disagrees with the release formulation: {check}")
 
     with mode:
         rss_before = _rss_mib()

@@ -50,7 +50,6 @@ def test_gradients_match_the_naive_loop(padding, batch):
     assert torch.autograd.gradcheck(lambda a, m: convex_upsample(a, m, 2, padding), (x, mask))
 
 
-
 def test_gradient_to_one_input_only_and_second_derivatives():
     torch.manual_seed(2)
     x = torch.randn(2, 3, 2, 3, dtype=torch.float64)
@@ -64,6 +63,7 @@ def test_gradient_to_one_input_only_and_second_derivatives():
         torch.testing.assert_close(got, want)
     a, m = x.clone().requires_grad_(), mask.clone().requires_grad_()
     assert torch.autograd.gradgradcheck(lambda u, v: convex_upsample(u, v, 2), (a, m))
+
 
 def test_replicate_padding_keeps_a_constant_field_constant_to_the_border():
     # Pure ego-translation: every static point has the scene flow -T. Zero padding ramps it to

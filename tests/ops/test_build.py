@@ -56,6 +56,7 @@ def test_huge_page_opt_in_gives_the_same_bits(tmp_path):
     for flag in ("1", None):
         assert all(torch.equal(a, b) for a, b in zip(results["0"], results[flag]))
 
+
 def test_loader_rejects_other_torch_version(tmp_path):
     """A stale build (recorded torch version != running torch) raises an ImportError with the fix."""
     import importlib.util
@@ -79,42 +80,35 @@ def test_loader_rejects_other_torch_version(tmp_path):
     assert "pip install --no-build-isolation" in res.stdout
 
 
+def _run_benchmark(script, *args, timeout=300):
+    """Run benchmarks/<script> with args from the repository root; fail with its output if it fails."""
+    root = Path(raft_msf.__file__).resolve().parents[1]
+    res = subprocess.run([sys.executable, str(root / "benchmarks" / script), *map(str, args)],
+                         capture_output=True, text=True, timeout=timeout, cwd=root)
+    assert res.returncode == 0, res.stdout + res.stderr
+    return res.stdout
+
+
 @pytest.mark.slow
 def test_benchmark_quick_runs(tmp_path):
-    root = Path(raft_msf.__file__).resolve().parents[1]
-    res = subprocess.run(
-        [sys.executable, str(root / "benchmarks" / "corr_lookup.py"), "--quick", "--out", str(tmp_path / "r.json")],
-        capture_output=True, text=True, timeout=300, cwd=root,
-    )
-    assert res.returncode == 0, res.stdout + res.stderr
+    _run_benchmark("corr_lookup.py", "--quick", "--out", tmp_path / "r.json")
     assert (tmp_path / "r.json").is_file()
 
 
 @pytest.mark.slow
 def test_model_ops_benchmark_quick_runs(tmp_path):
-    root = Path(raft_msf.__file__).resolve().parents[1]
-    res = subprocess.run(
-        [sys.executable, str(root / "benchmarks" / "model_ops.py"), "--quick", "--out", str(tmp_path / "m.json")],
-        capture_output=True, text=True, timeout=300, cwd=root,
-    )
-    assert res.returncode == 0, res.stdout + res.stderr
-    assert "channel_norm" in res.stdout and "convex_upsample" in res.stdout and "at most" in res.stdout
+    out = _run_benchmark("model_ops.py", "--quick", "--out", tmp_path / "m.json")
+    assert "channel_norm" in out and "convex_upsample" in out and "at most" in out
     assert (tmp_path / "m.json").is_file()
-
 
 
 @pytest.mark.slow
 def test_model_runtime_benchmark_quick_runs_with_the_compiled_path(tmp_path):
     """benchmarks/model_runtime.py --quick: the kernel and torch.compile'd paths are checked against the
     release formulation before they are timed (the script fails otherwise), and the ratios are printed."""
-    root = Path(raft_msf.__file__).resolve().parents[1]
-    res = subprocess.run(
-        [sys.executable, str(root / "benchmarks" / "model_runtime.py"), "--quick", "--threads", "2",
-         "--paths", "kernel", "compiled", "release", "--out", str(tmp_path / "t.json")],
-        capture_output=True, text=True, timeout=900, cwd=root,
-    )
-    assert res.returncode == 0, res.stdout + res.stderr
-    assert "kernel vs release formulation" in res.stdout and "compiled vs release formulation" in res.stdout
+    out = _run_benchmark("model_runtime.py", "--quick", "--threads", 2, "--paths", "kernel", "compiled", "release",
+                         "--out", tmp_path / "t.json", timeout=900)
+    assert "kernel vs release formulation" in out and "compiled vs release formulation" in out
     report = json.loads((tmp_path / "t.json").read_text())
     compiled = [r for r in report["results"] if r["path"] == "compiled"]
     assert len(compiled) == 1 and compiled[0]["compile_s"] > 0 and compiled[0]["check_vs_release"]

@@ -23,7 +23,6 @@ namespace {
 
 constexpr int kLanes = Vec::kLanes;
 
-
 // Lanes k < n of the lattice points i0 + k (each in [lo, hi) read from p[i0 + k], else 0).
 inline Vec lattice_load(const float* p, int64_t i0, int n, int64_t lo, int64_t hi, bool interior) {
   if (interior) return Vec::load(p + i0, n);

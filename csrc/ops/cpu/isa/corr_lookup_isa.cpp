@@ -31,7 +31,6 @@ constexpr int kLanes = Vec::kLanes;
 // Queries ahead whose window rows are prefetched (their pyramid rows lie far apart).
 constexpr int kPrefetchAhead = 4;
 
-
 // The window of one centre in one level (corr_kernel_common.h's make_window, same rules:
 // NaN/Inf and centres further than r + 2 outside the map are inactive).
 struct Win {
