@@ -3,10 +3,10 @@
 ``release_formulation()`` makes a RAFTMSF call run what the release runs: RAFT's CorrBlock
 (matmul volume / sqrt(C), avg_pool2d pyramid, grid_sample lookups with RAFT's meshgrid delta),
 the pure-torch warps (raft_msf.ops.reference_mode) and RAFT's SepConvGRU (separate z, r, q
-convs, (1 - z) h + z q), RAFT's convex upsampling (a broadcast product summed over the 9
-neighbours, one call for the disparity and one for the scene flow), the losses' point norms
-as ``Tensor.norm(p=2, dim=1)`` (Self-Mono-SF), float32, contiguous. Everything else (encoders,
-heads) is the same module code on both sides.
+convs over [h, context, motion] in every iteration, (1 - z) h + z q), RAFT's convex upsampling
+(a broadcast product summed over the 9 neighbours, one call for the disparity and one for the
+scene flow), the losses' point norms as ``Tensor.norm(p=2, dim=1)`` (Self-Mono-SF), float32,
+contiguous. Everything else (encoders, heads) is the same module code on both sides.
 """
 
 from __future__ import annotations
@@ -53,6 +53,16 @@ class RAFTCorrBlock:
         return torch.cat(out, dim=-1).permute(0, 3, 1, 2).contiguous().float()
 
 
+def release_gru_prepare(gru: SepConvGRU, context):
+    """The release has no per-image GRU constants: the context goes to every step as it is."""
+    return context
+
+
+def release_gru_step(gru: SepConvGRU, h, motion, context):
+    """RAFT's GRU on x = [context, motion], recomputed every iteration."""
+    return release_gru_forward(gru, h, torch.cat([context, motion], dim=1))
+
+
 def release_gru_forward(gru: SepConvGRU, h, x):
     """RAFT core/update.py SepConvGRU.forward with the module's own convs."""
     for convz, convr, convq in ((gru.convz1, gru.convr1, gru.convq1), (gru.convz2, gru.convr2, gru.convq2)):
@@ -90,6 +100,8 @@ def release_formulation() -> Iterator[None]:
     """Run RAFTMSF calls (and the self-supervised loss) in the release's formulation (module docstring)."""
     with reference_mode(True), mock.patch.object(raft_msf_model, "CorrBlock", RAFTCorrBlock), \
             mock.patch.object(SepConvGRU, "forward", release_gru_forward), \
+            mock.patch.object(SepConvGRU, "prepare", release_gru_prepare), \
+            mock.patch.object(SepConvGRU, "step", release_gru_step), \
             mock.patch.object(raft_msf_model, "convex_upsample", release_upsample), \
             mock.patch.object(scene_flow_loss_module, "channel_norm", release_norm):
         yield

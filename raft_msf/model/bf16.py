@@ -39,7 +39,15 @@ def cpu_has_native_bf16() -> bool:
     return False
 
 
-def _to_bf16(value: Any) -> Any:
+def _map_tuples(fn, value: Any) -> Any:
+    """fn on a value, or on the leaves of (named) tuples, keeping their types."""
+    if isinstance(value, tuple):
+        items = [_map_tuples(fn, v) for v in value]
+        return type(value)(*items) if hasattr(value, "_fields") else tuple(items)
+    return fn(value)
+
+
+def _leaf_to_bf16(value: Any) -> Any:
     if isinstance(value, Tensor) and value.is_floating_point():
         if value.dim() == 4:
             return value.to(torch.bfloat16, memory_format=torch.channels_last)
@@ -47,12 +55,18 @@ def _to_bf16(value: Any) -> Any:
     return value
 
 
-def _to_float(value: Any) -> Any:
+def _leaf_to_float(value: Any) -> Any:
     if isinstance(value, Tensor) and value.is_floating_point():
         return value.to(torch.float32).contiguous()
-    if isinstance(value, tuple):
-        return tuple(_to_float(v) for v in value)
     return value
+
+
+def _to_bf16(value: Any) -> Any:
+    return _map_tuples(_leaf_to_bf16, value)
+
+
+def _to_float(value: Any) -> Any:
+    return _map_tuples(_leaf_to_float, value)
 
 
 class Bf16Runner:
@@ -79,4 +93,8 @@ class Bf16Runner:
         return self._copy
 
     def __call__(self, *args: Any) -> Any:
-        return _to_float(self.copy()(*(_to_bf16(a) for a in args)))
+        return self.call("forward", *args)
+
+    def call(self, method: str, *args: Any) -> Any:
+        """``method`` of the bf16 copy on bf16 copies of args (tensors, also inside tuples); float32 results."""
+        return _to_float(getattr(self.copy(), method)(*(_to_bf16(a) for a in args)))

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 from dataclasses import dataclass
 from typing import Any, ContextManager, List, Optional, Sequence, Tuple
 
@@ -155,15 +156,15 @@ class RAFTMSF(nn.Module):
         return (self.config.mixed_precision and like.device.type == "cpu" and not self.training
                 and not torch.is_grad_enabled() and cpu_has_native_bf16())
 
-    def _stage(self, name: str, like: Tensor):
-        """The sub-module ``name`` (fnet, cnet, disp_init_head, update_block) as this call runs it."""
+    def _stage(self, name: str, like: Tensor, method: str = "forward"):
+        """The sub-module ``name`` (fnet, cnet, disp_init_head, update_block), or its ``method``, as this call runs it."""
         module = getattr(self, name)
         if not self._native_bf16(like):
-            return module
+            return module if method == "forward" else getattr(module, method)
         runners = self.__dict__.setdefault("_bf16_runners", {})
         if name not in runners or runners[name].module is not module:
             runners[name] = Bf16Runner(module)
-        return runners[name]
+        return runners[name] if method == "forward" else functools.partial(runners[name].call, method)
 
     def _autocast(self, like: Tensor) -> ContextManager[Any]:
         if not self.config.mixed_precision or self._native_bf16(like):
@@ -268,6 +269,8 @@ class RAFTMSF(nn.Module):
             net = torch.tanh(net)
             inp = torch.relu(inp)
             disp_logit = self._stage("disp_init_head", fmap1)(fmap1).float()
+        with record_function("raft_msf.update"), self._autocast(fmap1):
+            context = self._stage("update_block", fmap1, "prepare")(inp)
         sf = fmap1.new_zeros(b, 3, h8, w8)
 
         disps, sfs, flows = [], [], []
@@ -286,7 +289,7 @@ class RAFTMSF(nn.Module):
                 corr = corr_fn(coords.detach())
             with record_function("raft_msf.update"), self._autocast(fmap1):
                 net, mask, delta_logit, delta_sf = self._stage("update_block", fmap1)(
-                    net, inp, corr, flow8.detach(), logit_in, sf)
+                    net, context, corr, flow8.detach(), logit_in, sf)
             base = disp_logit if (itr == 0 and cfg.disp_init_grad) else logit_in
             disp_logit = base + delta_logit.float()
             sf = sf + cfg.sf_update_scale * delta_sf.float()

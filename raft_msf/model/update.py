@@ -6,7 +6,7 @@ small CPU model uses the same classes.
 
 from __future__ import annotations
 
-from typing import Dict, Sequence, Tuple
+from typing import NamedTuple, Sequence, Tuple
 
 import torch
 import torch.nn.functional as F
@@ -14,7 +14,7 @@ from torch import Tensor, nn
 
 from .upsample import bilinear_mask_logits
 
-__all__ = ["MotionEncoder", "SepConvGRU", "UpdateHead", "UpdateBlock"]
+__all__ = ["MotionEncoder", "GRUPass", "GRUContext", "SepConvGRU", "UpdateHead", "UpdateBlock"]
 
 #: Raw state channels the motion encoder appends to its features: induced flow (2), disparity (1), scene flow (3).
 STATE_CHANNELS = 6
@@ -58,56 +58,95 @@ class MotionEncoder(nn.Module):
         return torch.cat([self.relu(self.conv(features)), flow, disp, sf], dim=1)
 
 
-class SepConvGRU(nn.Module):
-    """Separable convolutional GRU (RAFT): a 1x5 pass then a 5x1 pass, each
-    z = sigma(conv_z[h, x]), r = sigma(conv_r[h, x]), q = tanh(conv_q[r*h, x]), h = (1 - z) h + z q.
+class GRUPass(NamedTuple):
+    """One pass (1x5 or 5x1) of :class:`SepConvGRU` with its constant input folded in.
 
-    Execution: z and r come from one convolution over [h, x] with conv_z's and conv_r's weights
-    stacked along the output channels (one read of [h, x], one sigmoid), and the update is
-    ``torch.lerp(h, q, z)``. The parameters stay the six separate convs (the released
-    state-dict layout); the stacked weights are rebuilt per call while grad mode is on or
-    under torch.compile (which folds them into the graph), and
-    cached (keyed by the parameters' storage and version) under no_grad / inference_mode
-    (parameters that are themselves inference tensors have no version: no cache).
+    ``weight_zr`` (2 hidden, hidden + motion, kh, kw): conv_z's and conv_r's weights over [h, motion]
+    stacked (z first); ``weight_q`` (hidden, hidden + motion, kh, kw) likewise for conv_q over
+    [r * h, motion]; ``context_zr`` (B, 2 hidden, h, w) and ``context_q`` (B, hidden, h, w): the
+    context's share of those convolutions plus their biases.
     """
 
-    def __init__(self, hidden_dim: int = 128, input_dim: int = 256):
+    weight_zr: Tensor
+    context_zr: Tensor
+    weight_q: Tensor
+    context_q: Tensor
+
+
+class GRUContext(NamedTuple):
+    """The GRU's per-image constants (:meth:`SepConvGRU.prepare`): one :class:`GRUPass` per pass."""
+
+    horizontal: GRUPass
+    vertical: GRUPass
+
+
+class SepConvGRU(nn.Module):
+    """Separable convolutional GRU (RAFT): a 1x5 pass then a 5x1 pass, each
+    z = sigma(conv_z[h, x]), r = sigma(conv_r[h, x]), q = tanh(conv_q[r*h, x]), h = (1 - z) h + z q,
+    with x = [context, motion] (``context_dim`` leading channels of x that stay the same over
+    the iterations of one image).
+
+    Execution: a convolution is linear in its input channels, so conv(W, [h, context, motion])
+    = conv(W_h,m, [h, motion]) + conv(W_context, context); :meth:`prepare` computes the
+    context's share (with the biases) once per image, and :meth:`step` runs one update on
+    [h, motion] only: a third fewer multiply-adds per iteration at the release's sizes, the
+    same result up to float reassociation. z and r come from one convolution (conv_z's and
+    conv_r's weights stacked along the output channels), the update is ``torch.lerp(h, q, z)``.
+    The parameters stay the six separate convs (the released state-dict layout).
+    """
+
+    def __init__(self, hidden_dim: int = 128, input_dim: int = 256, context_dim: int = 0):
         super().__init__()
+        if not 0 <= context_dim <= input_dim:
+            raise ValueError(f"context_dim must be in [0, input_dim={input_dim}], got {context_dim}")
         ch = hidden_dim + input_dim
         self.hidden_dim = hidden_dim
+        self.context_dim = context_dim
         self.convz1 = nn.Conv2d(ch, hidden_dim, (1, 5), padding=(0, 2))
         self.convr1 = nn.Conv2d(ch, hidden_dim, (1, 5), padding=(0, 2))
         self.convq1 = nn.Conv2d(ch, hidden_dim, (1, 5), padding=(0, 2))
         self.convz2 = nn.Conv2d(ch, hidden_dim, (5, 1), padding=(2, 0))
         self.convr2 = nn.Conv2d(ch, hidden_dim, (5, 1), padding=(2, 0))
         self.convq2 = nn.Conv2d(ch, hidden_dim, (5, 1), padding=(2, 0))
-        self._zr_cache: Dict[int, Tuple[tuple, Tensor, Tensor]] = {}
 
-    def _zr_params(self, convz: nn.Conv2d, convr: nn.Conv2d) -> Tuple[Tensor, Tensor]:
-        """conv_z's and conv_r's weights and biases stacked (z first)."""
-        if torch.compiler.is_compiling() or torch.is_grad_enabled():
-            return torch.cat([convz.weight, convr.weight]), torch.cat([convz.bias, convr.bias])
-        tensors = (convz.weight, convr.weight, convz.bias, convr.bias)
-        if any(t.is_inference() for t in tensors):  # inference tensors have no version counter
-            return torch.cat([convz.weight, convr.weight]), torch.cat([convz.bias, convr.bias])
-        key = tuple((t.data_ptr(), t._version, t.dtype, t.device) for t in tensors)
-        cached = self._zr_cache.get(id(convz))
-        if cached is None or cached[0] != key:
-            with torch.no_grad():
-                cached = (key, torch.cat([convz.weight, convr.weight]), torch.cat([convz.bias, convr.bias]))
-            self._zr_cache[id(convz)] = cached
-        return cached[1], cached[2]
+    def _split(self, weight: Tensor) -> Tuple[Tensor, Tensor]:
+        """A conv weight over [h, context, motion] -> (weight over [h, motion], weight over context)."""
+        hd, cd = self.hidden_dim, self.context_dim
+        return torch.cat([weight[:, :hd], weight[:, hd + cd:]], dim=1), weight[:, hd:hd + cd]
 
-    def _step(self, h: Tensor, x: Tensor, convz: nn.Conv2d, convr: nn.Conv2d, convq: nn.Conv2d) -> Tensor:
-        weight, bias = self._zr_params(convz, convr)
-        zr = torch.sigmoid(F.conv2d(torch.cat([h, x], dim=1), weight, bias, padding=convz.padding))
+    def _context_term(self, context: Tensor, weight: Tensor, bias: Tensor, padding) -> Tensor:
+        if self.context_dim == 0:
+            return bias.view(1, -1, 1, 1)
+        return F.conv2d(context, weight, bias, padding=padding)
+
+    def _prepare_pass(self, context: Tensor, convz: nn.Conv2d, convr: nn.Conv2d, convq: nn.Conv2d) -> GRUPass:
+        w_zr, c_zr = self._split(torch.cat([convz.weight, convr.weight]))
+        w_q, c_q = self._split(convq.weight)
+        padding = convz.padding
+        return GRUPass(w_zr, self._context_term(context, c_zr, torch.cat([convz.bias, convr.bias]), padding),
+                       w_q, self._context_term(context, c_q, convq.bias, padding))
+
+    def prepare(self, context: Tensor) -> GRUContext:
+        """(B, context_dim, h, w) context features -> the constants of :meth:`step` for this image."""
+        if context.dim() != 4 or context.shape[1] != self.context_dim:
+            raise ValueError(f"context must be (B, {self.context_dim}, h, w), got {tuple(context.shape)}")
+        return GRUContext(self._prepare_pass(context, self.convz1, self.convr1, self.convq1),
+                          self._prepare_pass(context, self.convz2, self.convr2, self.convq2))
+
+    def _pass(self, h: Tensor, motion: Tensor, p: GRUPass) -> Tensor:
+        padding = (p.weight_q.shape[-2] // 2, p.weight_q.shape[-1] // 2)
+        zr = torch.sigmoid(F.conv2d(torch.cat([h, motion], dim=1), p.weight_zr, padding=padding) + p.context_zr)
         z, r = zr.split(self.hidden_dim, dim=1)
-        q = torch.tanh(convq(torch.cat([r * h, x], dim=1)))
+        q = torch.tanh(F.conv2d(torch.cat([r * h, motion], dim=1), p.weight_q, padding=padding) + p.context_q)
         return torch.lerp(h, q, z)
 
+    def step(self, h: Tensor, motion: Tensor, context: GRUContext) -> Tensor:
+        """One update of the hidden state h (B, hidden, h, w) from the motion features (the non-context part of x)."""
+        return self._pass(self._pass(h, motion, context.horizontal), motion, context.vertical)
+
     def forward(self, h: Tensor, x: Tensor) -> Tensor:
-        h = self._step(h, x, self.convz1, self.convr1, self.convq1)
-        return self._step(h, x, self.convz2, self.convr2, self.convq2)
+        """One update from the full input x = [context, motion] (prepare + step)."""
+        return self.step(h, x[:, self.context_dim:], self.prepare(x[:, :self.context_dim]))
 
 
 class UpdateHead(nn.Sequential):
@@ -122,7 +161,10 @@ class UpdateHead(nn.Sequential):
 
 
 class UpdateBlock(nn.Module):
-    """One refinement step: (net, inp, corr, flow, disp_logit, sf) -> (net, mask, delta_disp_logit, delta_sf).
+    """One refinement step: (net, context, corr, flow, disp_logit, sf) -> (net, mask, delta_disp_logit, delta_sf).
+
+    ``context`` is :meth:`prepare` of the context features ``inp`` (B, context_dim, h, w), made
+    once per image and shared by its iterations.
 
     Args:
         corr_channels: channels of the correlation lookup (levels * (2r + 1)^2).
@@ -146,7 +188,7 @@ class UpdateBlock(nn.Module):
         super().__init__()
         self.mask_detach = mask_detach
         self.encoder = MotionEncoder(corr_channels, motion_corr_dims, motion_state_dims, motion_dim)
-        self.gru = SepConvGRU(hidden_dim, context_dim + motion_dim)
+        self.gru = SepConvGRU(hidden_dim, context_dim + motion_dim, context_dim)
         self.disp_head = UpdateHead(hidden_dim, 1, head_dims)
         self.sf_head = UpdateHead(hidden_dim, 3, head_dims)
         # No 0.25 factor on the mask (the release dropped RAFT's multiplication).
@@ -162,9 +204,13 @@ class UpdateBlock(nn.Module):
         elif mask_init != "default":
             raise ValueError(f"mask_init must be 'bilinear' or 'default', got {mask_init!r}")
 
-    def forward(self, net: Tensor, inp: Tensor, corr: Tensor, flow: Tensor, disp_logit: Tensor,
+    def prepare(self, inp: Tensor) -> GRUContext:
+        """The GRU's constants of the context features inp (B, context_dim, h, w) for every iteration."""
+        return self.gru.prepare(inp)
+
+    def forward(self, net: Tensor, context: GRUContext, corr: Tensor, flow: Tensor, disp_logit: Tensor,
                 sf: Tensor) -> Tuple[Tensor, Tensor, Tensor, Tensor]:
         motion = self.encoder(corr, flow, disp_logit, sf)
-        net = self.gru(net, torch.cat([inp, motion], dim=1))
+        net = self.gru.step(net, motion, context)
         mask = self.mask(net.detach() if self.mask_detach else net)
         return net, mask, self.disp_head(net), self.sf_head(net)

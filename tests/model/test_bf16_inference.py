@@ -4,10 +4,15 @@ import pytest
 import torch
 
 from raft_msf.model import RAFTMSF
+from raft_msf.model import raft_msf as raft_msf_module
 from raft_msf.model.bf16 import Bf16Runner, cpu_has_native_bf16
 from raft_msf.model.encoder import BasicEncoder
 
-needs_bf16 = pytest.mark.skipif(not cpu_has_native_bf16(), reason="CPU without AMX-BF16 / AVX512-BF16")
+
+@pytest.fixture
+def bf16_path(monkeypatch):
+    """Take the bf16 path on any CPU (without bf16 matrix units the same bf16 convolutions run, only slower)."""
+    monkeypatch.setattr(raft_msf_module, "cpu_has_native_bf16", lambda: True)
 
 SMALL = dict(feature_dim=32, hidden_dim=16, context_dim=16, encoder_dims=(8, 12, 16), corr_levels=2, corr_radius=2,
              motion_corr_dims=(16, 12), motion_state_dims=(8, 8), motion_dim=16, head_dims=(8, 8), mask_dim=16,
@@ -29,8 +34,7 @@ def _models():
     return fp32, bf16
 
 
-@needs_bf16
-def test_close_to_float32():
+def test_close_to_float32(bf16_path):
     fp32, bf16 = _models()
     img1, img2, K = _pair()
     with torch.inference_mode():
@@ -42,8 +46,7 @@ def test_close_to_float32():
         torch.testing.assert_close(a, b, rtol=0.1, atol=0.05 * float(b.abs().max()))
 
 
-@needs_bf16
-def test_copy_follows_weight_changes_and_state_dict_unchanged():
+def test_copy_follows_weight_changes_and_state_dict_unchanged(bf16_path):
     fp32, bf16 = _models()
     keys = list(bf16.state_dict())
     img1, img2, K = _pair()

@@ -247,7 +247,7 @@ def test_mask_detach_switch(mask_detach):
                         motion_state_dims=(4, 4), motion_dim=16, head_dims=(4, 4), mask_dim=8, mask_detach=mask_detach)
     b, h, w = 1, 4, 5
     net = torch.rand(b, 8, h, w, requires_grad=True)
-    net_out, mask, dd, dsf = block(net, torch.rand(b, 8, h, w), torch.rand(b, 18, h, w), torch.rand(b, 2, h, w),
+    net_out, mask, dd, dsf = block(net, block.prepare(torch.rand(b, 8, h, w)), torch.rand(b, 18, h, w), torch.rand(b, 2, h, w),
                                    torch.rand(b, 1, h, w), torch.rand(b, 3, h, w))
     assert mask.shape == (b, 576, h, w) and dd.shape == (b, 1, h, w) and dsf.shape == (b, 3, h, w)
     # A loss on the mask only: reaches the GRU (and the incoming hidden state) iff the mask is not detached.

@@ -1,4 +1,5 @@
-"""The update block's execution path (stacked z/r conv, lerp update) against RAFT's written-out GRU."""
+"""The update block's execution path (context share prepared once, stacked z/r conv, lerp update) against RAFT's
+written-out GRU."""
 
 import copy
 
@@ -21,22 +22,23 @@ def _raft_gru(gru: SepConvGRU, h, x):
     return h
 
 
+@pytest.mark.parametrize("context_dim", [0, 10, 24])
 @pytest.mark.parametrize("mode", ["grad", "no_grad", "inference"])
-def test_gru_matches_raft(mode):
-    gru = SepConvGRU(hidden_dim=16, input_dim=24)
+def test_gru_matches_raft(mode, context_dim):
+    gru = SepConvGRU(hidden_dim=16, input_dim=24, context_dim=context_dim)
     h = torch.tanh(torch.randn(2, 16, 7, 9))
     x = torch.randn(2, 24, 7, 9)
     want = _raft_gru(gru, h, x).detach()
     ctx = {"grad": torch.enable_grad, "no_grad": torch.no_grad, "inference": torch.inference_mode}[mode]
     with ctx():
         got = gru(h, x)
-        again = gru(h, x)  # cached stacked weights on the no-grad paths
+        again = gru(h, x)
     assert_close(got.detach(), want, scale=5)
     assert torch.equal(got, again)
 
 
 def test_gru_gradients_match_raft():
-    gru = SepConvGRU(hidden_dim=8, input_dim=12)
+    gru = SepConvGRU(hidden_dim=8, input_dim=12, context_dim=5)
     h = torch.tanh(torch.randn(1, 8, 5, 6)).requires_grad_()
     x = torch.randn(1, 12, 5, 6, requires_grad=True)
     g = torch.randn(1, 8, 5, 6)
@@ -47,8 +49,26 @@ def test_gru_gradients_match_raft():
         assert_close(a, b, scale=10)
 
 
-def test_gru_cache_follows_weight_updates():
-    gru = SepConvGRU(hidden_dim=8, input_dim=12)
+def test_one_prepared_context_serves_every_iteration():
+    """prepare(context) once, step() per iteration: RAFT's GRU on [context, motion_t] each time, values and gradients."""
+    gru = SepConvGRU(hidden_dim=8, input_dim=20, context_dim=12)
+    context = torch.randn(2, 12, 6, 7, requires_grad=True)
+    motions = [torch.randn(2, 8, 6, 7, requires_grad=True) for _ in range(3)]
+    h0 = torch.tanh(torch.randn(2, 8, 6, 7))
+    prepared = gru.prepare(context)
+    h, h_raft = h0, h0
+    for motion in motions:
+        h = gru.step(h, motion, prepared)
+        h_raft = _raft_gru(gru, h_raft, torch.cat([context, motion], dim=1))
+    assert_close(h, h_raft, scale=10)
+    inputs = [context, *motions, *gru.parameters()]
+    g = torch.randn_like(h)
+    for a, b in zip(torch.autograd.grad(h, inputs, g), torch.autograd.grad(h_raft, inputs, g)):
+        assert_close(a, b, scale=20)
+
+
+def test_gru_follows_weight_updates():
+    gru = SepConvGRU(hidden_dim=8, input_dim=12, context_dim=6)
     h, x = torch.tanh(torch.randn(1, 8, 5, 6)), torch.randn(1, 12, 5, 6)
     with torch.no_grad():
         before = gru(h, x)
@@ -61,6 +81,14 @@ def test_gru_cache_follows_weight_updates():
         other.convz2.weight.zero_()
         assert_close(other(h, x), _raft_gru(other, h, x), scale=5)
         assert_close(gru(h, x), after)
+
+
+def test_gru_argument_errors():
+    with pytest.raises(ValueError, match="context_dim must be in"):
+        SepConvGRU(hidden_dim=8, input_dim=12, context_dim=13)
+    gru = SepConvGRU(hidden_dim=8, input_dim=12, context_dim=4)
+    with pytest.raises(ValueError, match=r"context must be \(B, 4, h, w\), got \(1, 5, 3, 3\)"):
+        gru.prepare(torch.rand(1, 5, 3, 3))
 
 
 def test_release_layout_unchanged():
