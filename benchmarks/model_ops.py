@@ -8,6 +8,10 @@ Cases (float32, each pair checked for agreement before timing; medians of blocke
   * convex upsampling of a (B, 4, h, w) map (disparity + scene flow) with a (B, 576, h, w) mask:
     ``raft_msf.model.convex_upsample`` vs the release's two RAFT-style calls
     (``benchmarks/release.py``), without autograd (inference) and forward + backward, B = 1 and 2;
+  * the GRU's 10 updates of one image pair at the release's widths (hidden, context and motion
+    128 channels): ``SepConvGRU.prepare`` once + 10 ``step`` calls vs the release's GRU on
+    [context, motion] in every update (``benchmarks/release.py``), without autograd and forward +
+    backward (gradients to the hidden state, context, motion features and weights), B = 1 and 2;
   * the convolution share of one release-formulation inference call of the release-size model
     (10 iterations, torch.profiler): total / convolution time bounds any float32 speed-up that
     leaves the (shared) convolutions as they are.
@@ -25,10 +29,10 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import common  # noqa: E402
-from release import release_formulation, release_norm, release_upsample  # noqa: E402
+from release import release_formulation, release_gru_step, release_norm, release_upsample  # noqa: E402
 
 from raft_msf.losses._utils import channel_norm  # noqa: E402
-from raft_msf.model import RAFTMSF, convex_upsample, load_config  # noqa: E402
+from raft_msf.model import RAFTMSF, SepConvGRU, convex_upsample, load_config  # noqa: E402
 
 
 def _ms(fn, min_run_time):
@@ -69,6 +73,42 @@ def upsample_cases(h8, w8, min_run_time):
     return rows
 
 
+def gru_cases(h8, w8, min_run_time, width=128, updates=10):
+    torch.manual_seed(0)
+    gru = SepConvGRU(width, 2 * width, width)
+    rows = []
+    for b in (1, 2):
+        g = torch.Generator().manual_seed(b)
+        h0 = torch.tanh(torch.randn(b, width, h8, w8, generator=g)).requires_grad_()
+        context = torch.randn(b, width, h8, w8, generator=g, requires_grad=True)
+        motions = [torch.randn(b, width, h8, w8, generator=g, requires_grad=True) for _ in range(updates)]
+        inputs = [h0, context, *motions, *gru.parameters()]
+
+        def ours():
+            prepared, h = gru.prepare(context), h0
+            for motion in motions:
+                h = gru.step(h, motion, prepared)
+            return h
+
+        def rel():
+            h = h0
+            for motion in motions:
+                h = release_gru_step(gru, h, motion, context)
+            return h
+
+        gout = torch.randn(b, width, h8, w8, generator=g)
+        with torch.no_grad():
+            torch.testing.assert_close(ours(), rel(), rtol=1e-4, atol=1e-5)
+        for a, r in zip(torch.autograd.grad(ours(), inputs, gout), torch.autograd.grad(rel(), inputs, gout)):
+            torch.testing.assert_close(a, r, rtol=1e-3, atol=1e-4 * float(r.abs().max()))
+        for name, fn in (("prepare + step", ours), ("per-update (release)", rel)):
+            with torch.no_grad():
+                fwd = _ms(fn, min_run_time)
+            both = _ms(lambda: torch.autograd.grad(fn(), inputs, gout), min_run_time)
+            rows.append({"case": f"GRU {updates} updates B{b} {h8}x{w8}", "impl": name, "fwd_ms": fwd, "fwd_bwd_ms": both})
+    return rows
+
+
 def conv_share(config, h, w, iters):
     torch.manual_seed(0)
     model = RAFTMSF.from_config(load_config(config)).eval()
@@ -99,14 +139,15 @@ def main(argv=None) -> int:
     min_run_time = 0.05 if args.quick else 0.5
     started = time.perf_counter()
     rows = norm_cases(h, w, min_run_time) + upsample_cases(h // 8, w // 8, min_run_time)
+    rows += gru_cases(h // 8, w // 8, min_run_time, width=16 if args.quick else 128)
     share = conv_share("small" if args.quick else "raft_msf", h, w, 2 if args.quick else 10)
     print(f"{'case':42s} {'implementation':26s} {'fwd ms':>9s} {'fwd+bwd ms':>11s}")
     for r in rows:
         print(f"{r['case']:42s} {r['impl']:26s} {r['fwd_ms']:9.2f} {r['fwd_bwd_ms']:11.2f}")
     print(f"release-formulation inference {h}x{w} ({share['config']}, {share['iters']} iterations): "
           f"{share['profiled_s']:.3f} s profiled, convolutions {share['convolution_s']:.3f} s "
-          f"({100 * share['share']:.0f} %): a float32 speed-up that keeps the convolutions is at most "
-          f"{share['bound']:.2f}x")
+          f"({100 * share['share']:.0f} %): a float32 speed-up that keeps these convolutions is at most "
+          f"{share['bound']:.2f}x (the GRU rows above remove a third of the GRU's)")
     meta = common.metadata()
     meta["wall_s"] = time.perf_counter() - started
     out = Path(args.out) if args.out else common.ROOT / "benchmarks" / "results" / (
