@@ -15,7 +15,7 @@ import pytest
 import torch
 
 from raft_msf.train import ConfigError, Trainer, load_checkpoint, load_train_config, train
-from raft_msf.train.checkpoint import list_checkpoints
+from raft_msf.train.checkpoint import latest_checkpoint, list_checkpoints
 
 from .conftest import tiny_overrides
 
@@ -104,7 +104,10 @@ def test_resume_after_sigkill(synthetic_root, tmp_path):
     saved = list_checkpoints(ckdir)
     for p in saved:
         load_checkpoint(p)
-    k = max(load_checkpoint(p)["step"] for p in saved)
+    # The resume point is the checkpoint `latest` names: one step behind the newest file when the
+    # kill fell between a checkpoint's rename and the pointer's update.
+    k = load_checkpoint(latest_checkpoint(ckdir))["step"]
+    assert k >= max(load_checkpoint(p)["step"] for p in saved) - 1
     target = k + 2
     resumed = _run_cli([*ov, f"total_steps={target}", "--resume"])
     text, _ = resumed.communicate(timeout=120)
