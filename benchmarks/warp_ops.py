@@ -7,26 +7,26 @@ the reference before anything is timed):
 * project_scene_flow fwd;
 * warp_by_scene_flow fwd and fwd+bwd (gradients to image, disp and sf), C = 3 (an image) and C = 6;
 * bilinear_sample at the projected points, as the loss calls it: fwd; fwd+bwd C = 3 with the
-  coords gradient only (the stereo term: an input image); fwd+bwd C = 6 with both gradients (the
-  scene-flow term: image and 3-D points sampled in one call);
+  coords gradient only (the stereo term: an input image); fwd+bwd C = 9 with both gradients (the
+  scene-flow term: image, 3-D points and scene flow sampled in one call), at the projected points
+  and at points spread uniformly over the map (the image-gradient scatter's worst case: every
+  chunk of source rows reaches every row of the map);
 * forward_splat fwd (ones, the occlusion-mask use);
 
-at B = 2 x 256 x 832 (the resolution of the loss) and B = 2 x 32 x 104 (1/8, the lookup grid),
-each with 1 thread and with torch.get_num_threads() threads. Timing: torch.utils.benchmark
-Timer.blocked_autorange, median and IQR in milliseconds. Results (with metadata: git commit,
-torch version, thread counts) go to benchmarks/results/warp_ops.json, written atomically.
+at B = 2 x 32 x 104 (1/8, the lookup grid), B = 2 x 256 x 832 (the resolution of the loss) and
+B = 1 x 256 x 832 (the batch of train_step.py, where the image-gradient scatter of one image is
+split into chunks), each with 1 thread and with torch.get_num_threads() threads. Timing:
+torch.utils.benchmark Timer.blocked_autorange, median and IQR in milliseconds. Results (with metadata: git commit,
+torch version, CPU model, ISA flags and kernel copy, thread counts) go to
+benchmarks/results/warp_ops.json, written atomically.
 
-    python benchmarks/warp_ops.py            # full run (~1-2 min on 2 cores)
+    python benchmarks/warp_ops.py            # full run (~2-3 min on 2 cores)
     python benchmarks/warp_ops.py --quick    # smoke run: small size, short timing
 """
 
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import platform
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -35,8 +35,11 @@ from typing import Callable, Dict, List, Tuple
 import torch
 import torch.utils.benchmark as benchmark
 
-import raft_msf  # noqa: F401  (loads the kernels)
-from raft_msf.ops import bilinear_sample, forward_splat, project_scene_flow, reference, warp_by_scene_flow
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import common  # noqa: E402
+
+import raft_msf  # noqa: E402,F401  (loads the kernels)
+from raft_msf.ops import bilinear_sample, forward_splat, project_scene_flow, reference, warp_by_scene_flow  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results" / "warp_ops.json"
 
@@ -64,6 +67,12 @@ def make_inputs(b: int, c: int, h: int, w: int, seed: int = 0) -> Dict[str, torc
     }
 
 
+def spread_points(b: int, h: int, w: int, seed: int) -> torch.Tensor:
+    """(b, 2, h, w) sampling points uniform over [0, w - 1] x [0, h - 1], independent per pixel."""
+    g = torch.Generator().manual_seed(seed)
+    return torch.rand(b, 2, h, w, generator=g) * torch.tensor([w - 1.0, h - 1.0]).view(1, 2, 1, 1)
+
+
 def cases(b: int, h: int, w: int) -> List[Tuple[str, Dict, Callable, Callable, object]]:
     """(name, inputs, kernel fn, reference fn, backward) for one size.
 
@@ -80,15 +89,16 @@ def cases(b: int, h: int, w: int) -> List[Tuple[str, Dict, Callable, Callable, o
         ref = lambda x: reference.warp_by_scene_flow(x["image"], x["disp"], x["sf"], x["K"])  # noqa: E731
         out.append((f"warp_by_scene_flow fwd C={c}", x, kern, ref, False))
         out.append((f"warp_by_scene_flow fwd+bwd C={c}", x, kern, ref, True))
-    for c, grad_keys in ((3, ("coords",)), (6, ("image", "coords"))):
-        x = make_inputs(b, c, h, w, seed=10 + c)
+    for c, grad_keys, spread in ((3, ("coords",), False), (9, ("image", "coords"), False), (9, ("image", "coords"), True)):
+        x = make_inputs(b, c, h, w, seed=10 + c + spread)
         with torch.no_grad():
-            x["coords"] = project_scene_flow(x["disp"], x["sf"], x["K"])[0]
+            x["coords"] = spread_points(b, h, w, seed=c) if spread else project_scene_flow(x["disp"], x["sf"], x["K"])[0]
         kern = lambda x: bilinear_sample(x["image"], x["coords"])  # noqa: E731
         ref = lambda x: reference.bilinear_sample(x["image"], x["coords"])  # noqa: E731
         if c == 3:
             out.append(("bilinear_sample fwd C=3", x, kern, ref, False))
-        out.append((f"bilinear_sample fwd+bwd C={c} ({'+'.join(grad_keys)})", x, kern, ref, grad_keys))
+        where = ", spread points" if spread else ""
+        out.append((f"bilinear_sample fwd+bwd C={c} ({'+'.join(grad_keys)}){where}", x, kern, ref, grad_keys))
     out.append(("forward_splat fwd (ones)", x3, lambda x: forward_splat(x["flow"]),
                 lambda x: reference.forward_splat(x["flow"]), False))
     return out
@@ -146,25 +156,6 @@ def measure(run: Callable, threads: int, min_run_time: float) -> Dict[str, float
     return {"median_ms": m.median * 1e3, "iqr_ms": m.iqr * 1e3, "min_ms": min(m.times) * 1e3, "runs": len(m.times)}
 
 
-def git_commit() -> str:
-    try:
-        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True,
-                              cwd=Path(__file__).resolve().parent).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-
-
-def write_json_atomically(path: Path, payload: Dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    with open(tmp, "w") as f:
-        json.dump(payload, f, indent=2)
-        f.write("\n")
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--quick", action="store_true", help="smoke run: the small size only, short timing")
@@ -175,12 +166,12 @@ def main(argv=None) -> int:
     max_threads = torch.get_num_threads()
     thread_counts = sorted({1, max_threads})
     min_run_time = args.min_run_time if args.min_run_time is not None else (0.05 if args.quick else 0.5)
-    sizes = [(2, 32, 104)] if args.quick else [(2, 32, 104), (2, 256, 832)]
+    sizes = [(2, 32, 104)] if args.quick else [(2, 32, 104), (2, 256, 832), (1, 256, 832)]
     torch.manual_seed(0)
 
     rows = []
     print(f"torch {torch.__version__}, torch.get_num_threads() = {max_threads}, threads swept: {thread_counts}")
-    header = f"{'case':46s} {'size':>14s} {'thr':>3s} {'kernel ms':>10s} {'ref ms':>10s} {'speedup':>8s}"
+    header = f"{'case':58s} {'size':>14s} {'thr':>3s} {'kernel ms':>10s} {'ref ms':>10s} {'speedup':>8s}"
     print(header)
     print("-" * len(header))
     for b, h, w in sizes:
@@ -194,7 +185,7 @@ def main(argv=None) -> int:
                        "kernel": k, "reference": r, "speedup": r["median_ms"] / k["median_ms"],
                        "agreement": agreement}
                 rows.append(row)
-                print(f"{name:46s} {f'{b}x{h}x{w}':>14s} {threads:3d} {k['median_ms']:10.3f} {r['median_ms']:10.3f} "
+                print(f"{name:58s} {f'{b}x{h}x{w}':>14s} {threads:3d} {k['median_ms']:10.3f} {r['median_ms']:10.3f} "
                       f"{row['speedup']:7.1f}x", flush=True)
     torch.set_num_threads(max_threads)
 
@@ -205,11 +196,7 @@ def main(argv=None) -> int:
         "quick": args.quick,
         "min_run_time_s": min_run_time,
         "metadata": {
-            "git_commit": git_commit(),
-            "torch": torch.__version__,
-            "python": sys.version.split()[0],
-            "platform": platform.platform(),
-            "processor": platform.processor() or platform.machine(),
+            **common.metadata(),
             "torch_num_threads": max_threads,
             "thread_counts": thread_counts,
             "parallel_info": torch.__config__.parallel_info().splitlines()[:6],
@@ -217,7 +204,7 @@ def main(argv=None) -> int:
         },
         "results": rows,
     }
-    write_json_atomically(args.out, payload)
+    common.write_json_atomic(args.out, payload)
     print(f"wrote {args.out}")
     return 0
 

@@ -113,6 +113,19 @@ def test_model_runtime_benchmark_quick_runs_with_the_compiled_path(tmp_path):
     compiled = [r for r in report["results"] if r["path"] == "compiled"]
     assert len(compiled) == 1 and compiled[0]["compile_s"] > 0 and compiled[0]["check_vs_release"]
 
+
+@pytest.mark.slow
+def test_warp_ops_benchmark_quick_runs(tmp_path):
+    """benchmarks/warp_ops.py --quick checks every case against the reference before timing it and
+    records the CPU it ran on."""
+    out = _run_benchmark("warp_ops.py", "--quick", "--out", tmp_path / "w.json")
+    assert "bilinear_sample fwd+bwd C=9 (image+coords), spread points" in out
+    report = json.loads((tmp_path / "w.json").read_text())
+    assert report["metadata"]["cpu_model"] and report["metadata"]["kernel_isa"]
+    assert {r["case"] for r in report["results"]} >= {"forward_splat fwd (ones)", "warp_by_scene_flow fwd+bwd C=3"}
+    assert all(r["agreement"]["max_fraction_out_of_tolerance"] <= 1e-4 for r in report["results"])
+
+
 def test_wheel_metadata_pins_the_torch_the_kernels_were_built_against():
     """pip install . must not resolve another torch than the build's (issue: a CUDA torch 2.14 for a
     2.13+cpu build); the metadata provider pins the build environment's torch exactly."""
