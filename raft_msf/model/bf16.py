@@ -87,7 +87,7 @@ class Bf16Runner:
         """The bf16 channels-last copy, rebuilt if the original changed since the last call."""
         key = self._state_key()
         if self._copy is None or key != self._key:
-            with torch.inference_mode(False), torch.no_grad():  # versioned tensors: the GRU caches on them
+            with torch.inference_mode(False), torch.no_grad():  # plain tensors: usable outside inference_mode too
                 self._copy = copy.deepcopy(self.module).to(torch.bfloat16, memory_format=torch.channels_last)
             self._key = key
         return self._copy
@@ -95,6 +95,9 @@ class Bf16Runner:
     def __call__(self, *args: Any) -> Any:
         return self.call("forward", *args)
 
-    def call(self, method: str, *args: Any) -> Any:
-        """``method`` of the bf16 copy on bf16 copies of args (tensors, also inside tuples); float32 results."""
-        return _to_float(getattr(self.copy(), method)(*(_to_bf16(a) for a in args)))
+    def call(self, method: str, *args: Any, float_outputs: bool = True) -> Any:
+        """``method`` of the bf16 copy on bf16 copies of args (tensors, also inside tuples); float32
+        results, or with ``float_outputs=False`` the copy's own bf16 channels-last results (constants
+        that later calls take as they are, without a conversion per call)."""
+        out = getattr(self.copy(), method)(*(_to_bf16(a) for a in args))
+        return _to_float(out) if float_outputs else out

@@ -156,15 +156,21 @@ class RAFTMSF(nn.Module):
         return (self.config.mixed_precision and like.device.type == "cpu" and not self.training
                 and not torch.is_grad_enabled() and cpu_has_native_bf16())
 
-    def _stage(self, name: str, like: Tensor, method: str = "forward"):
-        """The sub-module ``name`` (fnet, cnet, disp_init_head, update_block), or its ``method``, as this call runs it."""
+    def _stage(self, name: str, like: Tensor, method: str = "forward", float_outputs: bool = True):
+        """The sub-module ``name`` (fnet, cnet, disp_init_head, update_block), or its ``method``, as this call runs it.
+
+        On the bf16 path ``float_outputs=False`` keeps the results bfloat16 (for values only the
+        same bf16 stage takes again); elsewhere it changes nothing.
+        """
         module = getattr(self, name)
         if not self._native_bf16(like):
             return module if method == "forward" else getattr(module, method)
         runners = self.__dict__.setdefault("_bf16_runners", {})
         if name not in runners or runners[name].module is not module:
             runners[name] = Bf16Runner(module)
-        return runners[name] if method == "forward" else functools.partial(runners[name].call, method)
+        if method == "forward" and float_outputs:
+            return runners[name]
+        return functools.partial(runners[name].call, method, float_outputs=float_outputs)
 
     def _autocast(self, like: Tensor) -> ContextManager[Any]:
         if not self.config.mixed_precision or self._native_bf16(like):
@@ -270,7 +276,8 @@ class RAFTMSF(nn.Module):
             inp = torch.relu(inp)
             disp_logit = self._stage("disp_init_head", fmap1)(fmap1).float()
         with record_function("raft_msf.update"), self._autocast(fmap1):
-            context = self._stage("update_block", fmap1, "prepare")(inp)
+            # the GRU's per-image constants; bf16 on the bf16 path, as the update block's copy takes them
+            context = self._stage("update_block", fmap1, "prepare", float_outputs=False)(inp)
         sf = fmap1.new_zeros(b, 3, h8, w8)
 
         disps, sfs, flows = [], [], []

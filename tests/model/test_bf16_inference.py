@@ -46,6 +46,25 @@ def test_close_to_float32(bf16_path):
         torch.testing.assert_close(a, b, rtol=0.1, atol=0.05 * float(b.abs().max()))
 
 
+def test_prepared_context_stays_bf16_on_the_bf16_path(bf16_path, monkeypatch):
+    """The GRU's per-image constants are made once in bf16 and reach every update as they are."""
+    _, bf16 = _models()
+    img1, img2, K = _pair()
+    seen = []
+    real_call = Bf16Runner.call
+
+    def spy(self, method, *args, **kw):
+        if method == "forward" and isinstance(self.module, type(bf16.update_block)):
+            seen.append(args[1])
+        return real_call(self, method, *args, **kw)
+
+    monkeypatch.setattr(Bf16Runner, "call", spy)
+    with torch.inference_mode():
+        bf16(img1, img2, K)
+    assert len(seen) == bf16.iters and all(c is seen[0] for c in seen)
+    assert all(t.dtype == torch.bfloat16 for p in seen[0] for t in p)
+
+
 def test_copy_follows_weight_changes_and_state_dict_unchanged(bf16_path):
     fp32, bf16 = _models()
     keys = list(bf16.state_dict())
