@@ -6,7 +6,8 @@ the pure-torch warps (raft_msf.ops.reference_mode) and RAFT's SepConvGRU (separa
 convs over [h, context, motion] in every iteration, (1 - z) h + z q), RAFT's convex upsampling
 (a broadcast product summed over the 9 neighbours, one call for the disparity and one for the
 scene flow), the losses' point norms as ``Tensor.norm(p=2, dim=1)`` (Self-Mono-SF), float32,
-contiguous. Everything else (encoders, heads) is the same module code on both sides.
+contiguous (the encoders too: RAFTMSF's channels-last inference is switched off). Everything
+else (encoders, heads) is the same module code on both sides.
 """
 
 from __future__ import annotations
@@ -103,5 +104,6 @@ def release_formulation() -> Iterator[None]:
             mock.patch.object(SepConvGRU, "prepare", release_gru_prepare), \
             mock.patch.object(SepConvGRU, "step", release_gru_step), \
             mock.patch.object(raft_msf_model, "convex_upsample", release_upsample), \
-            mock.patch.object(scene_flow_loss_module, "channel_norm", release_norm):
+            mock.patch.object(scene_flow_loss_module, "channel_norm", release_norm), \
+            mock.patch.object(raft_msf_model.RAFTMSF, "_channels_last", lambda self, like: False):
         yield

@@ -4,23 +4,46 @@ Layout (RAFT core/extractor.py, REFERENCE.md §2.1), with the stage widths as ar
 conv 7x7/2 (3 -> dims[0]) + norm + ReLU; 2 residual blocks at dims[0]; a stride-2 block to
 dims[1] and one more; a stride-2 block to dims[2] and one more; conv 1x1 dims[2] -> output_dim.
 The defaults (64, 96, 128) are RAFT's / RAFT-MSF's.
+
+The encoders keep the memory format of their input: a channels-last image runs every layer
+channels-last (the model's float32 CPU inference does, see RAFTMSF._channels_last).
 """
 
 from __future__ import annotations
 
 from typing import Literal, Sequence
 
+import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
-__all__ = ["NormKind", "make_norm", "ResidualBlock", "BasicEncoder"]
+__all__ = ["NormKind", "InstanceNorm2d", "make_norm", "ResidualBlock", "BasicEncoder"]
 
 NormKind = Literal["instance", "batch", "group", "none"]
+
+
+class InstanceNorm2d(nn.InstanceNorm2d):
+    """``nn.InstanceNorm2d`` (no affine parameters, no running statistics: RAFT's) that keeps a channels-last input channels-last.
+
+    torch's instance norm makes a channels-last (B, C, H, W) input contiguous and back (two
+    copies; 13 vs 4.5 ms for 1x64x128x416 on an AMD EPYC, 2 threads). Here each image is
+    normalised as a batch norm in training mode over its own (1, C, H, W) slice, which is the
+    same statistic (biased variance over H x W per channel) and has a channels-last kernel
+    (2.0 ms). Other inputs (contiguous, affine or tracked variants) take torch's instance norm.
+    """
+
+    def forward(self, x: Tensor) -> Tensor:
+        channels_last = x.dim() == 4 and not x.is_contiguous() and x.is_contiguous(memory_format=torch.channels_last)
+        if not channels_last or self.affine or self.track_running_stats:
+            return super().forward(x)
+        parts = [F.batch_norm(x[i:i + 1], None, None, training=True, eps=self.eps) for i in range(x.shape[0])]
+        return parts[0] if len(parts) == 1 else torch.cat(parts, dim=0)
 
 
 def make_norm(kind: NormKind, channels: int) -> nn.Module:
     """Normalisation layer by name: instance (no affine params, as RAFT), batch, group (channels/8 groups) or none."""
     if kind == "instance":
-        return nn.InstanceNorm2d(channels)
+        return InstanceNorm2d(channels)
     if kind == "batch":
         return nn.BatchNorm2d(channels)
     if kind == "group":

@@ -79,6 +79,11 @@ class _DispInitHead(nn.Module):
         return self.layers(fmap1)
 
 
+def _run_channels_last(encoder, x: Tensor) -> Tensor:
+    """encoder(x) with x (and so every layer) channels-last; the result contiguous again."""
+    return encoder(x.contiguous(memory_format=torch.channels_last)).contiguous()
+
+
 class RAFTMSF(nn.Module):
     """RAFT-MSF scene-flow network. Arguments: see :class:`RAFTMSFConfig` (same names, same defaults).
 
@@ -164,13 +169,27 @@ class RAFTMSF(nn.Module):
         """
         module = getattr(self, name)
         if not self._native_bf16(like):
-            return module if method == "forward" else getattr(module, method)
+            call = module if method == "forward" else getattr(module, method)
+            if name in ("fnet", "cnet") and self._channels_last(like):
+                return functools.partial(_run_channels_last, call)
+            return call
         runners = self.__dict__.setdefault("_bf16_runners", {})
         if name not in runners or runners[name].module is not module:
             runners[name] = Bf16Runner(module)
         if method == "forward" and float_outputs:
             return runners[name]
         return functools.partial(runners[name].call, method, float_outputs=float_outputs)
+
+    def _channels_last(self, like: Tensor) -> bool:
+        """The encoders run channels-last in this call: float32 CPU inference (no autograd, no autocast, not the bf16 path).
+
+        oneDNN's channels-last convolutions are faster on CPUs for these layers (1.1-2.8x per
+        layer, 256x832, AMD EPYC; benchmarks/README.md), and the encoders' norms keep the
+        format (InstanceNorm2d; batch norm has a channels-last kernel). Results equal the
+        contiguous run's within float tolerance; training keeps the contiguous layout.
+        """
+        return (like.device.type == "cpu" and not self.training and not torch.is_grad_enabled()
+                and not self.config.mixed_precision)
 
     def _autocast(self, like: Tensor) -> ContextManager[Any]:
         if not self.config.mixed_precision or self._native_bf16(like):

@@ -3,6 +3,7 @@ import torch
 from torch import nn
 
 from raft_msf.model import BasicEncoder, ResidualBlock
+from raft_msf.model.encoder import InstanceNorm2d
 
 
 @pytest.mark.parametrize("norm", ["instance", "batch", "group", "none"])
@@ -44,3 +45,32 @@ def test_bad_arguments():
         BasicEncoder(16, "layer")
     with pytest.raises(ValueError, match="three positive stage widths"):
         BasicEncoder(16, "batch", dims=(8, 16))
+
+
+@pytest.mark.parametrize("batch", [1, 3])
+def test_channels_last_instance_norm_matches_torch(batch):
+    # InstanceNorm2d keeps a channels-last input channels-last (batch norm per image) and equals
+    # torch's instance norm, values and gradients; contiguous inputs run torch's own code.
+    g = torch.Generator().manual_seed(batch)
+    x = (3.0 * torch.randn(batch, 6, 5, 7, generator=g) + 1.5).requires_grad_()
+    xc = x.detach().contiguous(memory_format=torch.channels_last).requires_grad_()
+    ours, ref = InstanceNorm2d(6), nn.InstanceNorm2d(6)
+    want, got = ref(x), ours(xc)
+    assert got.is_contiguous(memory_format=torch.channels_last) and not got.is_contiguous()
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+    w = torch.randn(want.shape, generator=g)
+    (gw,), (gg,) = torch.autograd.grad(want, x, w), torch.autograd.grad(got, xc, w)
+    torch.testing.assert_close(gg, gw, rtol=1e-4, atol=1e-5)
+    assert torch.equal(ours(x.detach()), ref(x.detach()))
+
+
+def test_encoder_keeps_the_channels_last_layout():
+    torch.manual_seed(0)
+    for norm in ("instance", "batch"):
+        enc = BasicEncoder(16, norm, dims=(8, 12, 16)).eval()
+        x = torch.rand(2, 3, 32, 64)
+        with torch.no_grad():
+            out = enc(x.contiguous(memory_format=torch.channels_last))
+            want = enc(x)
+        assert out.is_contiguous(memory_format=torch.channels_last)
+        torch.testing.assert_close(out, want, rtol=1e-4, atol=1e-4)
