@@ -34,6 +34,9 @@ Usage:
   python benchmarks/model_runtime.py            # 256x832 and 376x1248, 3 runs each, kernel/bf16/release
   python benchmarks/model_runtime.py --quick    # 128x256, 1 run, 2 iterations (smoke; RAFT's grid_sample
                                                 # lookup needs every pyramid level >= 2 pixels)
+  python benchmarks/model_runtime.py --rounds 5 --paths kernel release
+                                                # noisy host: the sweep 5 times, a ratio per round
+                                                # (its paths back to back), the median reported
 Writes benchmarks/results/model_runtime.json (or --out) atomically.
 """
 
@@ -212,6 +215,8 @@ def main(argv: List[str] = None) -> int:
     parser.add_argument("--sizes", nargs="+", default=["256x832", "376x1248"], help="HxW, multiples of 8")
     parser.add_argument("--iters", type=int, default=10, help="recurrent updates per call")
     parser.add_argument("--runs", type=int, default=3, help="timed calls per case (after one warm-up)")
+    parser.add_argument("--rounds", type=int, default=1,
+                        help="repeat the sweep; ratios are per round (paths back to back), then their median")
     parser.add_argument("--threads", type=int, default=0, help="torch.set_num_threads (0: torch's default)")
     parser.add_argument("--cpu-time", action="store_true", help="time with process CPU time (needs --threads 1)")
     parser.add_argument("--config", default="raft_msf", help="model preset name or config file")
@@ -223,27 +228,38 @@ def main(argv: List[str] = None) -> int:
         args.sizes, args.runs, args.iters = ["128x256"], 1, 2
     if args.cpu_time and args.threads != 1:
         parser.error("--cpu-time needs --threads 1 (CPU time equals wall time only for one thread)")
+    if args.rounds < 1:
+        parser.error(f"--rounds must be >= 1, got {args.rounds}")
     sizes = [tuple(int(v) for v in s.lower().split("x")) for s in args.sizes]
     results = []
+    per_round = {}  # (size, path) -> the ratio to release of each round
+    for rnd in range(args.rounds):
+        for size in sizes:
+            for path in args.paths:
+                case = {"size": size, "path": path, "iters": args.iters, "runs": args.runs, "threads": args.threads,
+                        "config": args.config, "cpu_time": args.cpu_time}
+                r = {**_run_case(case), "round": rnd}
+                results.append(r)
+                sp = r["split_profiled"]
+                split = (f"enc {sp['encoders_ms']:.0f} ms  corr {sp['correlation_ms']:.0f} ms  update {sp['update_ms']:.0f} ms"
+                         if sp else f"compile {r['compile_s']:.0f} s")
+                print(f"{size[0]}x{size[1]} {path:9s} median {r['median_s']:.3f} s  peak +{r['peak_rss_increase_mib']:.0f} MiB  "
+                      f"{split}  ({r['threads']} threads)"
+                      + (f"  check {r['check_vs_release']}" if r["check_vs_release"] else ""), flush=True)
+            by_path = {r["path"]: r["median_s"] for r in results if tuple(r["size"]) == tuple(size) and r["round"] == rnd}
+            for path in ("kernel", "bf16", "compiled"):
+                if path in by_path and "release" in by_path:
+                    ratio = by_path["release"] / by_path[path]
+                    per_round.setdefault((tuple(size), path), []).append(round(ratio, 3))
+                    print(f"{size[0]}x{size[1]} {path} vs release formulation: {ratio:.2f}x"
+                          + (f" (round {rnd + 1} of {args.rounds})" if args.rounds > 1 else ""), flush=True)
     ratios = []
-    for size in sizes:
-        for path in args.paths:
-            case = {"size": size, "path": path, "iters": args.iters, "runs": args.runs, "threads": args.threads,
-                    "config": args.config, "cpu_time": args.cpu_time}
-            r = _run_case(case)
-            results.append(r)
-            sp = r["split_profiled"]
-            split = (f"enc {sp['encoders_ms']:.0f} ms  corr {sp['correlation_ms']:.0f} ms  update {sp['update_ms']:.0f} ms"
-                     if sp else f"compile {r['compile_s']:.0f} s")
-            print(f"{size[0]}x{size[1]} {path:9s} median {r['median_s']:.3f} s  peak +{r['peak_rss_increase_mib']:.0f} MiB  "
-                  f"{split}  ({r['threads']} threads)"
-                  + (f"  check {r['check_vs_release']}" if r["check_vs_release"] else ""), flush=True)
-        by_path = {r["path"]: r["median_s"] for r in results if tuple(r["size"]) == tuple(size)}
-        for path in ("kernel", "bf16", "compiled"):
-            if path in by_path and "release" in by_path:
-                ratio = by_path["release"] / by_path[path]
-                ratios.append({"size": list(size), "path": path, "speedup_vs_release": round(ratio, 3)})
-                print(f"{size[0]}x{size[1]} {path} vs release formulation: {ratio:.2f}x", flush=True)
+    for (size, path), values in per_round.items():
+        ratios.append({"size": list(size), "path": path, "speedup_vs_release": round(statistics.median(values), 3),
+                       "per_round": values})
+        if args.rounds > 1:
+            print(f"{size[0]}x{size[1]} {path} vs release formulation: median {statistics.median(values):.2f}x "
+                  f"over {len(values)} rounds {values}", flush=True)
     report = {"benchmark": "model_runtime", "config": args.config, "quick": args.quick, "metadata": _metadata(),
               "results": results, "ratios": ratios}
     args.out.parent.mkdir(parents=True, exist_ok=True)

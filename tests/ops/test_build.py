@@ -115,6 +115,18 @@ def test_model_runtime_benchmark_quick_runs_with_the_compiled_path(tmp_path):
 
 
 @pytest.mark.slow
+def test_model_runtime_benchmark_rounds_report_per_round_ratios(tmp_path):
+    """--rounds repeats the sweep; each round's paths run back to back and give one ratio, the median is reported."""
+    out = _run_benchmark("model_runtime.py", "--quick", "--threads", 1, "--rounds", 2, "--paths", "kernel", "release",
+                         "--out", tmp_path / "r.json", timeout=900)
+    assert "(round 2 of 2)" in out and "over 2 rounds" in out
+    report = json.loads((tmp_path / "r.json").read_text())
+    assert sorted(r["round"] for r in report["results"]) == [0, 0, 1, 1]
+    (ratio,) = report["ratios"]
+    assert len(ratio["per_round"]) == 2 and min(ratio["per_round"]) <= ratio["speedup_vs_release"] <= max(ratio["per_round"])
+
+
+@pytest.mark.slow
 def test_warp_ops_benchmark_quick_runs(tmp_path):
     """benchmarks/warp_ops.py --quick checks every case against the reference before timing it and
     records the CPU it ran on."""
