@@ -12,6 +12,12 @@ Cases (float32, each pair checked for agreement before timing; medians of blocke
     128 channels): ``SepConvGRU.prepare`` once + 10 ``step`` calls vs the release's GRU on
     [context, motion] in every update (``benchmarks/release.py``), without autograd and forward +
     backward (gradients to the hidden state, context, motion features and weights), B = 1 and 2;
+  * memory layout (the channels-last encoders of float32 inference): single convolutions at the
+    encoders' and the update block's shapes, contiguous vs channels-last input (forward, no
+    autograd); the encoders' instance norm: torch's on a contiguous and on a channels-last input
+    vs ``raft_msf.model.encoder.InstanceNorm2d`` on a channels-last input; the encoders (fnet on
+    both images + cnet) of the release-size model contiguous vs channels-last, eval without
+    autograd and training-mode forward + backward;
   * the convolution share of one release-formulation inference call of the release-size model
     (10 iterations, torch.profiler): total / convolution time bounds any float32 speed-up that
     leaves the (shared) convolutions as they are.
@@ -33,6 +39,9 @@ from release import release_formulation, release_gru_step, release_norm, release
 
 from raft_msf.losses._utils import channel_norm  # noqa: E402
 from raft_msf.model import RAFTMSF, SepConvGRU, convex_upsample, load_config  # noqa: E402
+from raft_msf.model.encoder import InstanceNorm2d  # noqa: E402
+
+CL = torch.channels_last
 
 
 def _ms(fn, min_run_time):
@@ -109,6 +118,69 @@ def gru_cases(h8, w8, min_run_time, width=128, updates=10):
     return rows
 
 
+def layout_cases(config, h, w, min_run_time):
+    """Contiguous vs channels-last: convolutions at the model's shapes, the instance norm, the encoders."""
+    cfg = load_config(config)
+    d0, d1, d2 = cfg.encoder_dims
+    hd, cd = cfg.hidden_dim, cfg.context_dim
+    corr = cfg.corr_levels * (2 * cfg.corr_radius + 1) ** 2
+    h8, w8 = h // 8, w // 8
+    convs = [  # (in, out, kernel, stride, input height, input width)
+        (3, d0, 7, 2, h, w), (d0, d0, 3, 1, h // 2, w // 2), (d1, d1, 3, 1, h // 4, w // 4), (d2, d2, 3, 1, h8, w8),
+        (corr, cfg.motion_corr_dims[0], 1, 1, h8, w8), (hd + cd, hd + cd, (1, 5), 1, h8, w8),
+    ]
+    rows = []
+    with torch.no_grad():
+        for cin, cout, k, stride, ih, iw in convs:
+            torch.manual_seed(0)
+            pad = (k[0] // 2, k[1] // 2) if isinstance(k, tuple) else k // 2
+            conv = torch.nn.Conv2d(cin, cout, k, stride=stride, padding=pad)
+            x = torch.randn(1, cin, ih, iw, generator=torch.Generator().manual_seed(1))
+            xc = x.contiguous(memory_format=CL)
+            torch.testing.assert_close(conv(xc), conv(x), rtol=1e-4, atol=1e-4)
+            ks = "x".join(map(str, k)) if isinstance(k, tuple) else f"{k}x{k}"
+            for impl, inp in (("contiguous", x), ("channels-last", xc)):
+                rows.append({"case": f"conv {cin}->{cout} {ks}/{stride} at {ih}x{iw}", "impl": impl,
+                             "fwd_ms": _ms(lambda: conv(inp), min_run_time), "fwd_bwd_ms": None})
+        x = torch.randn(1, d0, h // 2, w // 2, generator=torch.Generator().manual_seed(2))
+        xc = x.contiguous(memory_format=CL)
+        ref, ours = torch.nn.InstanceNorm2d(d0), InstanceNorm2d(d0)
+        torch.testing.assert_close(ours(xc), ref(x), rtol=1e-4, atol=1e-4)
+        for impl, fn in (("torch, contiguous", lambda: ref(x)), ("torch, channels-last", lambda: ref(xc)),
+                         ("InstanceNorm2d, channels-last", lambda: ours(xc))):
+            rows.append({"case": f"instance norm (1, {d0}, {h // 2}, {w // 2})", "impl": impl,
+                         "fwd_ms": _ms(fn, min_run_time), "fwd_bwd_ms": None})
+    torch.manual_seed(0)
+    model = RAFTMSF.from_config(cfg)
+    g = torch.Generator().manual_seed(3)
+    pair = torch.rand(2, 3, h, w, generator=g)
+    img1 = pair[:1].contiguous()
+
+    def encoders(layout):
+        f = model.fnet(pair.contiguous(memory_format=layout)).contiguous()
+        c = model.cnet(img1.contiguous(memory_format=layout)).contiguous()
+        return f, c
+
+    def train_step(layout):
+        model.zero_grad(set_to_none=True)
+        f, c = encoders(layout)
+        (f.square().mean() + c.square().mean()).backward()
+
+    model.eval()
+    with torch.no_grad():
+        for a, b in zip(encoders(torch.contiguous_format), encoders(CL)):
+            torch.testing.assert_close(b, a, rtol=1e-3, atol=1e-3)
+        fwd = {name: _ms(lambda: encoders(layout), min_run_time)
+               for name, layout in (("contiguous", torch.contiguous_format), ("channels-last", CL))}
+    model.train()  # batch norm in training mode, as in a training step
+    both = {name: _ms(lambda: train_step(layout), min_run_time)
+            for name, layout in (("contiguous", torch.contiguous_format), ("channels-last", CL))}
+    for name in fwd:
+        rows.append({"case": f"encoders (fnet x2 + cnet) {h}x{w}", "impl": name, "fwd_ms": fwd[name],
+                     "fwd_bwd_ms": both[name]})
+    return rows
+
+
 def conv_share(config, h, w, iters):
     torch.manual_seed(0)
     model = RAFTMSF.from_config(load_config(config)).eval()
@@ -140,10 +212,13 @@ def main(argv=None) -> int:
     started = time.perf_counter()
     rows = norm_cases(h, w, min_run_time) + upsample_cases(h // 8, w // 8, min_run_time)
     rows += gru_cases(h // 8, w // 8, min_run_time, width=16 if args.quick else 128)
-    share = conv_share("small" if args.quick else "raft_msf", h, w, 2 if args.quick else 10)
-    print(f"{'case':42s} {'implementation':26s} {'fwd ms':>9s} {'fwd+bwd ms':>11s}")
+    config = "small" if args.quick else "raft_msf"
+    rows += layout_cases(config, h, w, min_run_time)
+    share = conv_share(config, h, w, 2 if args.quick else 10)
+    print(f"{'case':42s} {'implementation':30s} {'fwd ms':>9s} {'fwd+bwd ms':>11s}")
     for r in rows:
-        print(f"{r['case']:42s} {r['impl']:26s} {r['fwd_ms']:9.2f} {r['fwd_bwd_ms']:11.2f}")
+        both = "-" if r["fwd_bwd_ms"] is None else f"{r['fwd_bwd_ms']:.2f}"
+        print(f"{r['case']:42s} {r['impl']:30s} {r['fwd_ms']:9.2f} {both:>11s}")
     print(f"release-formulation inference {h}x{w} ({share['config']}, {share['iters']} iterations): "
           f"{share['profiled_s']:.3f} s profiled, convolutions {share['convolution_s']:.3f} s "
           f"({100 * share['share']:.0f} %): a float32 speed-up that keeps these convolutions is at most "

@@ -26,10 +26,11 @@ class InstanceNorm2d(nn.InstanceNorm2d):
     """``nn.InstanceNorm2d`` (no affine parameters, no running statistics: RAFT's) that keeps a channels-last input channels-last.
 
     torch's instance norm makes a channels-last (B, C, H, W) input contiguous and back (two
-    copies; 13 vs 4.5 ms for 1x64x128x416 on an AMD EPYC, 2 threads). Here each image is
-    normalised as a batch norm in training mode over its own (1, C, H, W) slice, which is the
-    same statistic (biased variance over H x W per channel) and has a channels-last kernel
-    (2.0 ms). Other inputs (contiguous, affine or tracked variants) take torch's instance norm.
+    copies: 10.0 vs 3.2 ms on a contiguous input for 1x64x128x416, AMD EPYC, 2 threads,
+    ``benchmarks/model_ops.py``). Here each image is normalised as a batch norm in training
+    mode over its own (1, C, H, W) slice, which is the same statistic (biased variance over
+    H x W per channel) and has a channels-last kernel (0.9 ms). Other inputs (contiguous,
+    affine or tracked variants) take torch's instance norm.
     """
 
     def forward(self, x: Tensor) -> Tensor:

@@ -183,10 +183,10 @@ class RAFTMSF(nn.Module):
     def _channels_last(self, like: Tensor) -> bool:
         """The encoders run channels-last in this call: float32 CPU inference (no autograd, no autocast, not the bf16 path).
 
-        oneDNN's channels-last convolutions are faster on CPUs for these layers (1.1-2.8x per
-        layer, 256x832, AMD EPYC; benchmarks/README.md), and the encoders' norms keep the
-        format (InstanceNorm2d; batch norm has a channels-last kernel). Results equal the
-        contiguous run's within float tolerance; training keeps the contiguous layout.
+        oneDNN's channels-last convolutions are faster on CPUs for these layers (1.1-1.5x per
+        layer, encoders 1.35x at 256x832, AMD EPYC; benchmarks/model_ops.py), and the encoders'
+        norms keep the format (InstanceNorm2d; batch norm has a channels-last kernel). Results
+        equal the contiguous run's within float tolerance; training keeps the contiguous layout.
         """
         return (like.device.type == "cpu" and not self.training and not torch.is_grad_enabled()
                 and not self.config.mixed_precision)
