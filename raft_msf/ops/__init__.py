@@ -8,6 +8,7 @@ from ._dispatch import reference_mode, set_reference_mode, use_reference
 from ._isa import cpu_capability, cpu_capability_scope, set_cpu_capability, supported_cpu_capabilities
 from .correlation import AlternateCorrBlock, CorrBlock, corr_lookup, corr_lookup_alt, corr_pyramid
 from .correlation1d import AlternateCorrBlock1D, CorrBlock1D, corr1d_lookup, corr1d_lookup_alt, corr1d_pyramid
+from .memory import cached_bytes, empty_cache
 from .warping import bilinear_sample, forward_splat, project_scene_flow, warp_by_scene_flow
 
 __all__ = [
@@ -16,6 +17,7 @@ __all__ = [
     "CorrBlock",
     "CorrBlock1D",
     "bilinear_sample",
+    "cached_bytes",
     "corr1d_lookup",
     "corr1d_lookup_alt",
     "corr1d_pyramid",
@@ -24,6 +26,7 @@ __all__ = [
     "corr_pyramid",
     "cpu_capability",
     "cpu_capability_scope",
+    "empty_cache",
     "forward_splat",
     "project_scene_flow",
     "reference_mode",

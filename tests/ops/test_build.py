@@ -27,36 +27,6 @@ def test_correlation_ops_registered():
         assert hasattr(torch.ops.raft_msf, name), name
 
 
-
-_HUGE_PAGE_CHILD = r"""
-import sys, torch, raft_msf
-from raft_msf import ops
-g = torch.Generator().manual_seed(0)
-f1, f2 = torch.randn(1, 16, 48, 64, generator=g), torch.randn(1, 16, 48, 64, generator=g)
-coords = torch.rand(1, 2, 48, 64, generator=g) * 60
-pyramid = ops.corr_pyramid(f1, f2, 2)
-out = ops.corr_lookup(pyramid, coords, 3)
-torch.save([p.clone() for p in pyramid] + [out], sys.argv[1])
-"""
-
-
-def test_huge_page_opt_in_gives_the_same_bits(tmp_path):
-    """RAFT_MSF_HUGE_PAGES=0 (no huge-page advice) only changes how the big outputs are mapped, never
-    a value: the same bits as the default (advice on, also when set to 1)."""
-    results = {}
-    for flag in ("0", "1", None):
-        env = {k: v for k, v in os.environ.items() if k != "RAFT_MSF_HUGE_PAGES"}
-        if flag is not None:
-            env["RAFT_MSF_HUGE_PAGES"] = flag
-        path = tmp_path / f"out_{flag}.pt"
-        res = subprocess.run([sys.executable, "-c", _HUGE_PAGE_CHILD, str(path)], env=env, capture_output=True,
-                             text=True, timeout=120)
-        assert res.returncode == 0, res.stdout + res.stderr
-        results[flag] = torch.load(path)
-    for flag in ("1", None):
-        assert all(torch.equal(a, b) for a, b in zip(results["0"], results[flag]))
-
-
 def test_loader_rejects_other_torch_version(tmp_path):
     """A stale build (recorded torch version != running torch) raises an ImportError with the fix."""
     import importlib.util

@@ -53,6 +53,7 @@ COVERAGE = {
     "_corr_lookup_fused": "test_fuzz_correlation", "_corr_lookup_fused_backward": "test_fuzz_correlation",
     "_corr_block_backward": "test_fuzz_correlation",
     "_parallel_threads_used": "test_fuzz_parallel_threads_used",
+    "_buffer_cache_bytes": "test_fuzz_buffer_cache", "_empty_buffer_cache": "test_fuzz_buffer_cache",
     # 1-D (stereo) correlation: the private backward ops run through the public ops' autograd
     "corr1d_pyramid": "test_fuzz_correlation_1d", "_corr1d_pyramid_backward": "test_fuzz_correlation_1d",
     "corr1d_lookup": "test_fuzz_correlation_1d", "_corr1d_lookup_backward": "test_fuzz_correlation_1d",
@@ -488,6 +489,32 @@ def test_fuzz_parallel_threads_used(n):
             _ops._parallel_threads_used(n)
         return
     assert 1 <= _ops._parallel_threads_used(n) <= torch.get_num_threads()
+
+
+@settings(FUZZ, max_examples=max(3, EXAMPLES // 3))
+@given(data=st.data())
+def test_fuzz_buffer_cache(data):
+    """Outputs in reused (NaN-poisoned) cache blocks equal the reference; the idle count adds up."""
+    g = _gen(data)
+    dtype = data.draw(st.sampled_from(DTYPES), label="dtype")
+    queries = data.draw(st.sampled_from([(64, 96), (128, 192), (96, 160)]), label="fmap1 size")
+    h2, w2 = data.draw(st.integers(4, 24), label="h2"), data.draw(st.integers(4, 24), label="w2")
+    f1 = torch.randn(1, 4, *queries, generator=g, dtype=dtype)
+    f2 = torch.randn(1, 4, h2, w2, generator=g, dtype=dtype)
+    _ops._empty_buffer_cache()
+    assert _ops._buffer_cache_bytes() == 0
+    for _ in range(2):  # the second pyramid takes the first's (poisoned) blocks
+        pyramid = ops.corr_pyramid(f1, f2, 2)
+        expected_idle = sum(t.nbytes for t in pyramid if t.nbytes >= 8 << 20)
+        for t in pyramid:
+            t.fill_(math.nan)
+        del pyramid, t
+        assert _ops._buffer_cache_bytes() == expected_idle
+    pyramid = ops.corr_pyramid(f1, f2, 2)
+    for level, (got, want) in enumerate(zip(pyramid, reference.corr_pyramid(f1, f2, 2))):
+        _close(got, want, f"corr_pyramid level {level} from cached blocks")
+    _ops._empty_buffer_cache()
+    assert _ops._buffer_cache_bytes() == 0
 
 
 # ------------------------------------------------------------------------------------------------

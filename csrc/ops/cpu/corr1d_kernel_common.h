@@ -1,5 +1,5 @@
 // Shared pieces of the 1-D (stereo) correlation CPU kernels, on top of the 2-D ones
-// (corr_kernel_common.h: the NaN-safe window, the lattice range, empty_big).
+// (corr_kernel_common.h: the NaN-safe window, the lattice range; buffer_cache.h: empty_big).
 //
 // A 1-D lookup is RAFT-Stereo's: a volume row of width w viewed as an (1, w) map sampled at
 // y = 0, so its window is exactly the 2-D window of a height-1 map (make_window with y = 0;

@@ -11,9 +11,6 @@
 // x-offset (slow), b the y-offset (fast): RAFT's channel order.
 #pragma once
 
-#include <cstdlib>
-#include <string>
-
 #include <ATen/ATen.h>
 #include <ATen/OpMathType.h>
 
@@ -22,9 +19,7 @@
 #include <cstdint>
 #include <vector>
 
-#if defined(__linux__)
-#include <sys/mman.h>
-#endif
+#include "buffer_cache.h"
 
 #if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__) && defined(__linux__)
 // Runtime-dispatched clones of the hot vector loops (no -march flag is needed, so the
@@ -249,35 +244,6 @@ inline void chunked_scatter(int64_t N, int64_t chunks, int64_t total, scalar_t* 
       }
     });
   }
-}
-
-// RAFT_MSF_HUGE_PAGES=0 in the environment (read once) turns the huge-page advice of empty_big
-// off. It is on by default: faster pyramid builds and 1-D lookups in the benchmarks; but when the
-// kernel has to compact memory for 2 MiB pages, the fault stalls (one profiled 376x1248 model call:
-// pyramid build 2.4 s instead of 0.17 s; benchmarks/README.md), so latency-bound users can opt out.
-inline bool huge_pages_enabled() {
-  static const bool enabled = [] {
-    const char* v = std::getenv("RAFT_MSF_HUGE_PAGES");
-    return !(v != nullptr && std::string(v) == "0");
-  }();
-  return enabled;
-}
-
-// at::empty for big outputs (the pyramid levels, dense level gradients). Unless opted out it
-// asks Linux for transparent huge pages on the 2 MiB-aligned interior before the first touch, so
-// a fresh mapping costs one page fault per 2 MiB instead of per 4 KiB (THP in "madvise" mode, the
-// common default; a no-op elsewhere and on memory the allocator reuses).
-inline at::Tensor empty_big(at::IntArrayRef sizes, const at::TensorOptions& options) {
-  at::Tensor t = at::empty(sizes, options);
-#if defined(__linux__) && defined(MADV_HUGEPAGE)
-  if (!huge_pages_enabled()) return t;
-  const uintptr_t huge = uintptr_t(1) << 21;
-  const uintptr_t begin = reinterpret_cast<uintptr_t>(t.data_ptr());
-  const uintptr_t end = begin + static_cast<uintptr_t>(t.nbytes());
-  const uintptr_t lo = (begin + huge - 1) & ~(huge - 1), hi = end & ~(huge - 1);
-  if (t.nbytes() >= (size_t(8) << 20) && hi > lo) madvise(reinterpret_cast<void*>(lo), hi - lo, MADV_HUGEPAGE);
-#endif
-  return t;
 }
 
 }  // namespace corr
