@@ -76,6 +76,37 @@ def test_lookup_output_and_level_gradients_from_poisoned_blocks():
         assert_close(a, b)
 
 
+def _run_poisoned_twice(fn):
+    """fn() -> tensors; run it, fill every output with NaN, free them, and run again (the second
+    run's big outputs take those blocks)."""
+    for t in fn():
+        t.fill_(math.nan)
+    return fn()
+
+
+def test_1d_pyramid_lookup_and_level_gradients_from_poisoned_blocks():
+    g = torch.Generator().manual_seed(2)
+    f1, f2 = torch.randn(1, 8, 256, 256, generator=g), torch.randn(1, 8, 256, 256, generator=g)
+    coords = torch.rand(1, 1, 256, 256, generator=g) * 270 - 7
+    radius, levels = 8, 4
+    grad = torch.randn(1, levels * (2 * radius + 1), 256, 256, generator=g)
+    assert grad.nbytes >= MIN_CACHED_BYTES
+
+    def run():
+        pyramid = [t.requires_grad_() for t in ops.corr1d_pyramid(f1, f2, levels)]
+        out = ops.corr1d_lookup(pyramid, coords, radius)
+        grads = torch.autograd.grad(out, pyramid, grad)
+        return [t.detach() for t in pyramid] + [out.detach()] + list(grads)
+
+    got = _run_poisoned_twice(run)
+    ref_pyramid = [t.requires_grad_() for t in reference.corr1d_pyramid(f1, f2, levels)]
+    ref_out = reference.corr1d_lookup(ref_pyramid, coords, radius)
+    want = [t.detach() for t in ref_pyramid] + [ref_out.detach()] + list(torch.autograd.grad(ref_out, ref_pyramid, grad))
+    for a, b in zip(got, want):
+        assert torch.isfinite(a).all()
+        assert_close(a, b)
+
+
 def test_small_outputs_are_not_cached():
     f1, f2 = _fmaps(4, 4)  # level 0: 1.5 MiB
     ops.corr_pyramid(f1, f2, 1)
