@@ -21,7 +21,10 @@ Method:
     block on CPUs with AMX-BF16 / AVX512-BF16, raft_msf.model.bf16); "release" the release's
     formulation (benchmarks/release.py: RAFT's grid_sample CorrBlock, pure-torch warps, RAFT's
     GRU, float32, contiguous); "reference" forces raft_msf.ops.reference_mode() only;
-    "compiled" is the kernel path under ``torch.compile(model, fullgraph=True)`` (inductor,
+    "final" the kernel path with ``final_only=True`` (what ``raft_msf.inference.predict`` runs: the
+    mask head and the upsampling for the last iteration only, RAFT's "upsampling only at the
+    end"; the release formulation upsamples every iteration, as the release does); "compiled" is
+    the kernel path under ``torch.compile(model, fullgraph=True)`` (inductor,
     default options; opt-in, as its first call compiles for a minute or more: ``compile_s``
     is that call's time, and the peak RSS includes compilation; record_function labels vanish
     in the compiled graph, so no split).
@@ -97,9 +100,9 @@ def _case(args: Dict, queue) -> None:
         mode = raft_msf.ops.reference_mode(args["path"] == "reference")
     run = torch.compile(model, fullgraph=True) if args["path"] == "compiled" else model
 
-    def call(module=run):
+    def call(module=run, final_only=args["path"] == "final"):
         with torch.no_grad() if args["path"] == "compiled" else torch.inference_mode():
-            return module(img1, img2, K, iters=args["iters"])
+            return module(img1, img2, K, iters=args["iters"], final_only=final_only)
 
     check = None
     compile_s = None
@@ -107,9 +110,9 @@ def _case(args: Dict, queue) -> None:
         t0 = time.perf_counter()
         call()
         compile_s = time.perf_counter() - t0
-    if args["path"] in ("kernel", "bf16", "compiled"):
+    if args["path"] in ("kernel", "final", "bf16", "compiled"):
         with release_formulation():
-            want = call(model).flow[-1]
+            want = call(model, False).flow[-1]
         got = call().flow[-1]
         epe = float((got - want).norm(dim=1).mean())
         magnitude = float(want.norm(dim=1).mean())
@@ -221,7 +224,7 @@ def main(argv: List[str] = None) -> int:
     parser.add_argument("--cpu-time", action="store_true", help="time with process CPU time (needs --threads 1)")
     parser.add_argument("--config", default="raft_msf", help="model preset name or config file")
     parser.add_argument("--paths", nargs="+", default=["kernel", "bf16", "release"],
-                        choices=["kernel", "bf16", "release", "reference", "compiled"])
+                        choices=["kernel", "final", "bf16", "release", "reference", "compiled"])
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "model_runtime.json")
     args = parser.parse_args(argv)
     if args.quick:
@@ -247,7 +250,7 @@ def main(argv: List[str] = None) -> int:
                       f"{split}  ({r['threads']} threads)"
                       + (f"  check {r['check_vs_release']}" if r["check_vs_release"] else ""), flush=True)
             by_path = {r["path"]: r["median_s"] for r in results if tuple(r["size"]) == tuple(size) and r["round"] == rnd}
-            for path in ("kernel", "bf16", "compiled"):
+            for path in ("kernel", "final", "bf16", "compiled"):
                 if path in by_path and "release" in by_path:
                     ratio = by_path["release"] / by_path[path]
                     per_round.setdefault((tuple(size), path), []).append(round(ratio, 3))

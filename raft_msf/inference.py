@@ -203,12 +203,12 @@ def predict(
                 # Plain and flipped pairs in one batch (eval mode: no batch statistics are shared).
                 K_flip = flip_intrinsics(K_net, net_size[1])
                 out = model(torch.cat([x1n, torch.flip(x1n, dims=[3])]), torch.cat([x2n, torch.flip(x2n, dims=[3])]),
-                            torch.cat([K_net, K_flip]), iters=iters)
+                            torch.cat([K_net, K_flip]), iters=iters, final_only=True)
                 disp_r, sf_r = flip_back(out.disp[-1][b:], out.sf[-1][b:])
                 disp = _blend_flipped(out.disp[-1][:b], disp_r)
                 sf = _blend_flipped(out.sf[-1][:b], sf_r)
             else:
-                out = model(x1n, x2n, K_net, iters=iters)
+                out = model(x1n, x2n, K_net, iters=iters, final_only=True)
                 disp, sf = out.disp[-1], out.sf[-1]
             disp = _resize(disp.float(), (height, width)).cpu()
             sf = _resize(sf.float(), (height, width)).cpu() * (baseline / model_baseline)

@@ -41,7 +41,8 @@ DOWNSAMPLE = 8
 
 @dataclass
 class SceneFlowOutput:
-    """Per-iteration full-resolution estimates (one list entry per iteration, the last is the final one).
+    """Per-iteration full-resolution estimates (one list entry per iteration, the last is the final
+    one; only the final one for ``final_only=True``).
 
     disp: (B, 1, H, W) disparity as a fraction of the image width (pixels = disp * W).
     sf: (B, 3, H, W) scene flow in metres, camera frame of the source image.
@@ -229,16 +230,21 @@ class RAFTMSF(nn.Module):
         return torch.sigmoid(logit) * self.config.max_disp
 
     # ---- forward -----------------------------------------------------------------------------
-    def forward(self, img1: Tensor, img2: Tensor, K: Tensor, *, iters: Optional[int] = None) -> SceneFlowOutput:
+    def forward(self, img1: Tensor, img2: Tensor, K: Tensor, *, iters: Optional[int] = None,
+                final_only: bool = False) -> SceneFlowOutput:
         """Scene flow from img1 to img2.
 
         Args:
             img1, img2: (B, 3, H, W) RGB in [0, 1] (no normalisation), H and W multiples of 8.
             K: (B, 3, 3) intrinsics of the H x W images.
             iters: number of updates (default: config.iters).
+            final_only: upsample the last iteration only (RAFT's inference timing: "upsampling only
+                at the end"); the intermediate iterations skip the mask head and the upsampling.
+                The final estimate is the same as with ``final_only=False``.
 
         Returns:
-            :class:`SceneFlowOutput` with one full-resolution estimate per iteration.
+            :class:`SceneFlowOutput` with one full-resolution estimate per iteration (one in all
+            with ``final_only``).
         """
         self._check_inputs(img1, img2, K)
         b = img1.shape[0]
@@ -246,15 +252,17 @@ class RAFTMSF(nn.Module):
             fmaps = self._stage("fnet", img1)(torch.cat([img1, img2], dim=0))
             ctx = self._stage("cnet", img1)(img1)
         fmap1, fmap2 = fmaps.float().split(b, dim=0)
-        return self._estimate(fmap1, fmap2, ctx, K, img1.shape[-2:], iters)
+        return self._estimate(fmap1, fmap2, ctx, K, img1.shape[-2:], iters, final_only)
 
     def forward_bidirectional(self, img1: Tensor, img2: Tensor, K: Tensor, K2: Optional[Tensor] = None, *,
-                              iters: Optional[int] = None) -> Tuple[SceneFlowOutput, SceneFlowOutput]:
+                              iters: Optional[int] = None,
+                              final_only: bool = False) -> Tuple[SceneFlowOutput, SceneFlowOutput]:
         """Both directions with shared weights, batched: (img1 -> img2, img2 -> img1).
 
         The encoders run once on [img1, img2]; the two directions then run as one batch of 2B.
         The context encoder's BatchNorm (in training mode) sees both frames' statistics
-        together, as a batch of 2B would. K2 defaults to K (intrinsics of img2).
+        together, as a batch of 2B would. K2 defaults to K (intrinsics of img2); ``iters`` and
+        ``final_only`` as in :meth:`forward`.
 
         Returns:
             (forward, backward): forward has disparity of img1 and scene flow 1 -> 2, backward
@@ -270,13 +278,13 @@ class RAFTMSF(nn.Module):
         fmaps = fmaps.float()
         fmap1, fmap2 = fmaps.split(b, dim=0)
         out = self._estimate(fmaps, torch.cat([fmap2, fmap1], dim=0), ctx, torch.cat([K, K2], dim=0),
-                             img1.shape[-2:], iters)
+                             img1.shape[-2:], iters, final_only)
         fwd = SceneFlowOutput(*([t[:b] for t in seq] for seq in (out.disp, out.sf, out.flow)))
         bwd = SceneFlowOutput(*([t[b:] for t in seq] for seq in (out.disp, out.sf, out.flow)))
         return fwd, bwd
 
     def _estimate(self, fmap1: Tensor, fmap2: Tensor, ctx: Tensor, K: Tensor, size: Sequence[int],
-                  iters: Optional[int]) -> SceneFlowOutput:
+                  iters: Optional[int], final_only: bool = False) -> SceneFlowOutput:
         cfg = self.config
         iters = cfg.iters if iters is None else int(iters)
         if iters < 1:
@@ -313,12 +321,15 @@ class RAFTMSF(nn.Module):
                 coords, flow8 = project_scene_flow(disp_lookup, sf, K8, cfg.baseline)
             with record_function("raft_msf.corr_lookup"):
                 corr = corr_fn(coords.detach())
+            output = itr == iters - 1 or not final_only
             with record_function("raft_msf.update"), self._autocast(fmap1):
                 net, mask, delta_logit, delta_sf = self._stage("update_block", fmap1)(
-                    net, context, corr, flow8.detach(), logit_in, sf)
+                    net, context, corr, flow8.detach(), logit_in, sf, output)
             base = disp_logit if (itr == 0 and cfg.disp_init_grad) else logit_in
             disp_logit = base + delta_logit.float()
             sf = sf + cfg.sf_update_scale * delta_sf.float()
+            if not output:
+                continue
             with record_function("raft_msf.upsample"):
                 mask = mask.float()
                 pad = cfg.upsample_padding

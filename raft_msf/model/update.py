@@ -6,7 +6,7 @@ small CPU model uses the same classes.
 
 from __future__ import annotations
 
-from typing import NamedTuple, Sequence, Tuple
+from typing import NamedTuple, Optional, Sequence, Tuple
 
 import torch
 import torch.nn.functional as F
@@ -209,8 +209,9 @@ class UpdateBlock(nn.Module):
         return self.gru.prepare(inp)
 
     def forward(self, net: Tensor, context: GRUContext, corr: Tensor, flow: Tensor, disp_logit: Tensor,
-                sf: Tensor) -> Tuple[Tensor, Tensor, Tensor, Tensor]:
+                sf: Tensor, need_mask: bool = True) -> Tuple[Tensor, Optional[Tensor], Tensor, Tensor]:
+        """``need_mask=False`` skips the mask head (mask None): an iteration whose output is not upsampled."""
         motion = self.encoder(corr, flow, disp_logit, sf)
         net = self.gru.step(net, motion, context)
-        mask = self.mask(net.detach() if self.mask_detach else net)
+        mask = self.mask(net.detach() if self.mask_detach else net) if need_mask else None
         return net, mask, self.disp_head(net), self.sf_head(net)

@@ -46,6 +46,17 @@ def test_close_to_float32(bf16_path):
         torch.testing.assert_close(a, b, rtol=0.1, atol=0.05 * float(b.abs().max()))
 
 
+def test_final_only_on_the_bf16_path(bf16_path):
+    """final_only skips the bf16 mask head of the other iterations; the final estimate is the same."""
+    _, bf16 = _models()
+    img1, img2, K = _pair()
+    with torch.inference_mode():
+        full, last = bf16(img1, img2, K), bf16(img1, img2, K, final_only=True)
+    assert len(last) == 1
+    for a, b in zip(last.disp + last.sf + last.flow, (full.disp[-1], full.sf[-1], full.flow[-1])):
+        assert torch.equal(a, b)
+
+
 def test_prepared_context_stays_bf16_on_the_bf16_path(bf16_path, monkeypatch):
     """The GRU's per-image constants are made once in bf16 and reach every update as they are."""
     _, bf16 = _models()

@@ -84,6 +84,31 @@ def test_shapes_and_iterations():
     assert len(model(img1, img2, intrinsics(2, H, W), iters=1)) == 1
 
 
+@pytest.mark.parametrize("mode", ["train", "eval", "inference"])
+def test_final_only_gives_the_last_iteration_alone(mode):
+    """final_only=True: one entry, the same bits as the last of the full run (skipping the mask head
+    of the other iterations changes no state); also bidirectional, and gradients still flow."""
+    model = tiny_model()
+    model.train(mode == "train")
+    img1, img2 = smooth_pair(2, H, W)
+    K = intrinsics(2, H, W)
+    ctx = torch.inference_mode() if mode == "inference" else torch.enable_grad()
+    with ctx:
+        torch.manual_seed(0)
+        full = model(img1, img2, K)
+        torch.manual_seed(0)
+        last = model(img1, img2, K, final_only=True)
+        fwd_full, bwd_full = model.forward_bidirectional(img1, img2, K)
+        fwd_last, bwd_last = model.forward_bidirectional(img1, img2, K, final_only=True)
+    for got, want in ((last, full), (fwd_last, fwd_full), (bwd_last, bwd_full)):
+        assert len(got) == len(got.disp) == len(got.sf) == len(got.flow) == 1
+        for a, b in zip(got.disp + got.sf + got.flow, (want.disp[-1], want.sf[-1], want.flow[-1])):
+            assert torch.equal(a, b)
+    if mode == "train":
+        names = _grad_names(model, last.disp[-1].mean() + last.sf[-1].mean())
+        assert "update_block.mask.0.weight" in names and "fnet.conv1.weight" in names
+
+
 def test_default_model_smoke():
     torch.manual_seed(0)
     model = RAFTMSF(iters=2)
