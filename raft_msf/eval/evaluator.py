@@ -51,6 +51,7 @@ from ..geometry import (
 from ..inference import flip_back
 from ..inference import flip_postprocess as blend_flipped
 from ..io_utils import atomic_write_text
+from ..model import RAFTMSF
 from .error_maps import disparity_error_image, flow_error_image, save_error_image, scene_flow_error_image
 from .metrics import (
     DEPTH_METRIC_NAMES,
@@ -94,6 +95,8 @@ def _last(output, attr: str) -> Tensor:
 
 def _run(model, img1: Tensor, img2: Tensor, K: Tensor, iters: Optional[int], bidirectional: bool) -> Tuple[Tensor, Tensor]:
     kwargs = {} if iters is None else {"iters": int(iters)}
+    if isinstance(model, RAFTMSF):
+        kwargs["final_only"] = True  # only the last estimate is scored
     if bidirectional and hasattr(model, "forward_bidirectional"):
         out, _ = model.forward_bidirectional(img1, img2, K, **kwargs)
     else:
