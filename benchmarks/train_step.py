@@ -118,7 +118,8 @@ def main(argv=None) -> int:
     model = RAFTMSF.from_config(cfg).train()
     loss_fn = SelfSupSceneFlowLoss()
     opt = torch.optim.Adam(model.parameters(), lr=1e-4)
-    registered = sorted(n for n in dir(torch.ops.raft_msf) if not n.startswith("_"))
+    registered = sorted(n.split("::", 1)[1] for n in torch._C._dispatch_get_all_op_names()
+                        if n.startswith("raft_msf::") and not n.split("::", 1)[1].startswith("_"))
     cases = []
     for h, w in sizes:
         g = torch.Generator().manual_seed(1)
