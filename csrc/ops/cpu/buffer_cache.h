@@ -3,11 +3,11 @@
 //
 // A model call at one resolution asks for the same big blocks every time (215 MiB for level 0
 // at 376x1248). Fresh, they come as new mappings from the C library, and every 4 KiB page
-// faults on its first write (about 60 ms per 215 MiB on a 2-vCPU AMD EPYC VM). Advising them onto
-// transparent huge pages (this library's earlier default) cut that but stalled first calls for
-// ~2 s at 376x1248 there (the VM's never-touched 2 MiB pages). So blocks of at least kMinCachedBytes go
-// back to a process-wide cache when their tensor dies and are handed to the next request of
-// the same byte size, already mapped.
+// faults on its first write (about 60 ms per 215 MiB on a 2-vCPU AMD EPYC VM, development
+// script). Advising them onto transparent huge pages (this library's earlier default) cut that
+// but stalled first calls for ~2 s at 376x1248 there (benchmarks/README.md, 2026-12-21
+// afternoon). So blocks of at least kMinCachedBytes go back to a process-wide cache when their
+// tensor dies and are handed to the next request of the same byte size, already mapped.
 //
 // Contract of empty_big: the same result as at::empty(sizes, options) (uninitialised, contiguous,
 // 64-byte aligned); CPU only. The cache keeps at most RAFT_MSF_BUFFER_CACHE_MIB MiB of idle
