@@ -33,6 +33,7 @@ applies lambda_sf_pnt = 0.2, lambda_sf_sm = 200 (and the optional per-iteration 
 
 from __future__ import annotations
 
+import contextlib
 from typing import NamedTuple, Optional, Tuple
 
 import torch
@@ -72,18 +73,28 @@ def _one_direction(
     ssim_weight: float,
     smooth_beta: float,
     photometric: Photometric,
+    consistency_grad: bool,
 ) -> Tuple[Tensor, Tensor, Tensor, Tensor]:
     """(image, points, smoothness, consistency) of one direction src -> tgt; coords_src = p' (B, 2, H, W)."""
-    # One sampling call for the target image, points and scene flow: same coordinates.
-    samples, inside = ops.bilinear_sample(torch.cat([img_tgt, points_tgt, sf_tgt], dim=1), coords_src)
-    img_warp, points_warp, sf_warp = samples.split([img_tgt.shape[1], 3, 3], dim=1)
+    # Separate sampling calls, so that the backward scatters a gradient only into the maps that
+    # need one: the image passes gradient to the coordinates alone, the points to both, and the
+    # target scene flow only when the consistency term is trained.
+    img_warp, inside = ops.bilinear_sample(img_tgt, coords_src)
+    if consistency_grad:
+        samples, _ = ops.bilinear_sample(torch.cat([points_tgt, sf_tgt], dim=1), coords_src)
+        points_warp, sf_warp = samples.split([3, 3], dim=1)
+    else:
+        points_warp, _ = ops.bilinear_sample(points_tgt, coords_src)
     mask_src = mask_src & inside.bool()
     image = masked_mean(photometric_distance(img_src, img_warp, ssim_weight, photometric), mask_src)
     norm_src = channel_norm(points_src) + POINT_NORM_EPS
     point_error = channel_norm(points_src + sf_src - points_warp) / norm_src
     points = masked_mean(point_error, mask_src)
     smoothness = (edge_aware_smoothness_map(sf_src, img_src, smooth_beta) / norm_src).mean()
-    consistency = masked_mean(channel_norm(sf_src + sf_warp) / norm_src, mask_src)
+    with contextlib.nullcontext() if consistency_grad else torch.no_grad():
+        if not consistency_grad:
+            sf_warp, _ = ops.bilinear_sample(sf_tgt, coords_src)
+        consistency = masked_mean(channel_norm(sf_src + sf_warp) / norm_src, mask_src)
     return image, points, smoothness, consistency
 
 
@@ -102,6 +113,7 @@ def scene_flow_loss(
     smooth_beta: float = DEFAULT_SMOOTH_BETA,
     baseline: float = KITTI_BASELINE_M,
     photometric: Photometric = "ssim_l1",
+    consistency_grad: bool = True,
 ) -> SceneFlowLossTerms:
     """Image, 3-D point, 3-D smoothness and forward-backward consistency terms of both scene flows.
 
@@ -121,6 +133,9 @@ def scene_flow_loss(
         baseline: stereo baseline in metres of the disparity -> depth conversion.
         photometric: distance of the image term, ``"ssim_l1"`` (Self-Mono-SF) or ``"census"``
             (:func:`raft_msf.losses.photometric.census_distance`).
+        consistency_grad: False computes the consistency term without autograd (a value for
+            logging, no gradient): for a caller that weighs it 0, it saves the backward through
+            the target scene flow's sampling. The other terms and their gradients are unchanged.
 
     Returns:
         SceneFlowLossTerms(image, points, smoothness, consistency), 0-dim tensors (sums of both directions).
@@ -155,6 +170,8 @@ def scene_flow_loss(
             check_mask(occ_disp2, img2, "occ_disp2")
             mask2 = mask2 & occ_disp2
 
-    fwd = _one_direction(img1, img2, points1, points2, sf_fwd, sf_bwd, coords_fwd, mask1, ssim_weight, smooth_beta, photometric)
-    bwd = _one_direction(img2, img1, points2, points1, sf_bwd, sf_fwd, coords_bwd, mask2, ssim_weight, smooth_beta, photometric)
+    fwd = _one_direction(img1, img2, points1, points2, sf_fwd, sf_bwd, coords_fwd, mask1, ssim_weight, smooth_beta,
+                         photometric, consistency_grad)
+    bwd = _one_direction(img2, img1, points2, points1, sf_bwd, sf_fwd, coords_bwd, mask2, ssim_weight, smooth_beta,
+                         photometric, consistency_grad)
     return SceneFlowLossTerms(*(f + b for f, b in zip(fwd, bwd)))

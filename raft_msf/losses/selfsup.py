@@ -357,7 +357,7 @@ class SelfSupSceneFlowLoss(nn.Module):
         return scene_flow_loss(
             left1, left2, down(disp1), down(disp2), down(sf_fwd), down(sf_bwd), K, down_mask(occ1), down_mask(occ2),
             disocclusion=self.use_occlusion, ssim_weight=self.ssim_weight, smooth_beta=self.smooth_beta,
-            baseline=self.baseline, photometric=self.sf_photometric,
+            baseline=self.baseline, photometric=self.sf_photometric, consistency_grad=False,
         ).image
 
     def forward(
@@ -419,6 +419,7 @@ class SelfSupSceneFlowLoss(nn.Module):
                 smooth_beta=self.smooth_beta,
                 baseline=self.baseline,
                 photometric=self.sf_photometric,
+                consistency_grad=self.sf_consistency_weight > 0,
             )
             sf_image = sf.image
             for coarse in coarse_inputs:

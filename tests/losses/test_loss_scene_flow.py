@@ -68,6 +68,49 @@ def test_gradients_reach_disparities_and_scene_flows(plane_scene):
         assert t.grad is not None and torch.isfinite(t.grad).all() and t.grad.abs().sum() > 0
 
 
+def _single_sampling_terms(s, disp1, disp2, sf_fwd, sf_bwd):
+    """The terms with one 9-channel sampling call per direction (image, points and scene flow
+    together, the earlier formulation): the reference of the split calls."""
+    from raft_msf import ops
+    from raft_msf.geometry import backproject, disp_to_depth
+    from raft_msf.losses._utils import channel_norm, masked_mean
+    from raft_msf.losses.photometric import photometric_distance
+    from raft_msf.losses.scene_flow import POINT_NORM_EPS
+
+    p1, p2 = (backproject(disp_to_depth(d, s.K), s.K) for d in (disp1, disp2))
+    terms = []
+    for img_s, img_t, ps, pt, fs, ft, d in ((s.img_l1, s.img_l2, p1, p2, sf_fwd, sf_bwd, disp1),
+                                            (s.img_l2, s.img_l1, p2, p1, sf_bwd, sf_fwd, disp2)):
+        coords, _ = ops.project_scene_flow(d, fs, s.K)
+        samples, inside = ops.bilinear_sample(torch.cat([img_t, pt, ft], dim=1), coords)
+        img_w, pt_w, ft_w = samples.split([3, 3, 3], dim=1)
+        mask = inside.bool()
+        norm = channel_norm(ps) + POINT_NORM_EPS
+        terms.append((masked_mean(photometric_distance(img_s, img_w), mask),
+                      masked_mean(channel_norm(ps + fs - pt_w) / norm, mask),
+                      masked_mean(channel_norm(fs + ft_w) / norm, mask)))
+    return [a + b for a, b in zip(*terms)]
+
+
+@pytest.mark.parametrize("consistency_grad", [True, False])
+def test_split_sampling_matches_one_call_values_and_gradients(plane_scene, consistency_grad):
+    s = plane_scene
+    base = (s.disp_l1 * 1.05, s.disp_l2 * 0.97, s.sf_fwd + 0.05, s.sf_bwd - 0.03)
+    new = [t.clone().requires_grad_(True) for t in base]
+    ref = [t.clone().requires_grad_(True) for t in base]
+    terms = scene_flow_loss(s.img_l1, s.img_l2, *new, s.K, disocclusion=False, consistency_grad=consistency_grad)
+    image, points, consistency = _single_sampling_terms(s, *ref)
+    for got, want in ((terms.image, image), (terms.points, points), (terms.consistency, consistency)):
+        torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
+    # The consistency term carries a gradient only when asked for; weighted 0 it adds nothing.
+    assert (terms.consistency.grad_fn is not None) == consistency_grad
+    weight = 0.5 if consistency_grad else 0.0
+    (terms.image + terms.points + weight * terms.consistency).backward()
+    (image + points + weight * consistency).backward()
+    for a, b in zip(new, ref):
+        torch.testing.assert_close(a.grad, b.grad, rtol=1e-9, atol=1e-12)
+
+
 def test_bad_inputs_raise(plane_scene):
     s = plane_scene
     with pytest.raises(ValueError, match="3 channel"):

@@ -77,6 +77,8 @@ def test_terms_combine_with_the_constructor_weights(plane_scene):
     assert torch.isclose(t["sf"], t["sf_image"] + 0.7 * t["sf_points"] + 11.0 * t["sf_smooth"] + 0.9 * t["sf_consistency"])
     default = SelfSupSceneFlowLoss()(*_scene_inputs(plane_scene, perturb=0.05)).terms
     assert default["sf_consistency"] > 0  # logged, but weighted 0 in the published loss
+    # Weighted 0 it is computed without autograd (consistency_grad=False): the same logged value.
+    torch.testing.assert_close(default["sf_consistency"], t["sf_consistency"], rtol=1e-12, atol=0)
     assert torch.isclose(default["sf"], default["sf_image"] + 0.2 * default["sf_points"] + 200 * default["sf_smooth"])
 
 
