@@ -5,9 +5,10 @@
 the pure-torch warps (raft_msf.ops.reference_mode) and RAFT's SepConvGRU (separate z, r, q
 convs over [h, context, motion] in every iteration, (1 - z) h + z q), RAFT's convex upsampling
 (a broadcast product summed over the 9 neighbours, one call for the disparity and one for the
-scene flow), the losses' point norms as ``Tensor.norm(p=2, dim=1)`` (Self-Mono-SF), float32,
-contiguous (the encoders too: RAFTMSF's channels-last inference is switched off). Everything
-else (encoders, heads) is the same module code on both sides.
+scene flow), the losses' point norms as ``Tensor.norm(p=2, dim=1)`` and SSIM's 3x3 means as
+``avg_pool2d(3, stride=1)`` (Self-Mono-SF), float32, contiguous (the encoders too: RAFTMSF's
+channels-last inference is switched off). Everything else (encoders, heads, the rest of the
+loss) is the same module code on both sides.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from unittest import mock
 import torch
 import torch.nn.functional as F
 
+from raft_msf.losses import photometric as photometric_loss_module
 from raft_msf.losses import scene_flow as scene_flow_loss_module
 from raft_msf.model import raft_msf as raft_msf_model
 from raft_msf.model.update import SepConvGRU
@@ -96,6 +98,10 @@ def release_norm(x):
     return x.norm(p=2, dim=1, keepdim=True)
 
 
+def release_box_mean3(x):
+    return F.avg_pool2d(x, photometric_loss_module.SSIM_WINDOW, stride=1)
+
+
 @contextlib.contextmanager
 def release_formulation() -> Iterator[None]:
     """Run RAFTMSF calls (and the self-supervised loss) in the release's formulation (module docstring)."""
@@ -105,5 +111,6 @@ def release_formulation() -> Iterator[None]:
             mock.patch.object(SepConvGRU, "step", release_gru_step), \
             mock.patch.object(raft_msf_model, "convex_upsample", release_upsample), \
             mock.patch.object(scene_flow_loss_module, "channel_norm", release_norm), \
+            mock.patch.object(photometric_loss_module, "box_mean3", release_box_mean3), \
             mock.patch.object(raft_msf_model.RAFTMSF, "_channels_last", lambda self, like: False):
         yield

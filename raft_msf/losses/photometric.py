@@ -37,6 +37,7 @@ __all__ = [
     "CENSUS_INTENSITY_SCALE",
     "Photometric",
     "PHOTOMETRIC_KINDS",
+    "box_mean3",
     "ssim_term",
     "census_distance",
     "photometric_distance",
@@ -62,6 +63,23 @@ Photometric = Literal["ssim_l1", "census"]
 PHOTOMETRIC_KINDS = ("ssim_l1", "census")
 
 
+def box_mean3(t: Tensor) -> Tensor:
+    """3x3 mean, stride 1, no padding: ``F.avg_pool2d(t, 3, stride=1)`` up to float rounding.
+
+    Two separable 3-tap sums of shifted views: ~5-10x faster than avg_pool2d's CPU kernel on
+    NCHW maps, forward and backward (the pooling was ~45 % of the loss's time). The release's
+    SSIM uses avg_pool2d (``benchmarks/release.py`` keeps it as the baseline).
+
+    Args:
+        t: (..., H, W), H, W >= 3.
+
+    Returns:
+        (..., H - 2, W - 2).
+    """
+    rows = t[..., :-2] + t[..., 1:-1] + t[..., 2:]
+    return (rows[..., :-2, :] + rows[..., 1:-1, :] + rows[..., 2:, :]) / (SSIM_WINDOW * SSIM_WINDOW)
+
+
 def ssim_term(x: Tensor, y: Tensor) -> Tensor:
     """Per-pixel, per-channel SSIM dissimilarity clamp((1 - SSIM(x, y)) / 2, 0, 1).
 
@@ -78,18 +96,11 @@ def ssim_term(x: Tensor, y: Tensor) -> Tensor:
     if x.shape[-2] < SSIM_WINDOW or x.shape[-1] < SSIM_WINDOW:
         raise ValueError(f"ssim_term needs H, W >= {SSIM_WINDOW}, got {tuple(x.shape[-2:])}")
 
-    def pool(t: Tensor) -> Tensor:
-        # 3x3 mean, stride 1, no padding (= F.avg_pool2d(t, 3, stride=1) up to float rounding), as
-        # two separable 3-tap sums of shifted views: ~5-10x faster than avg_pool2d's CPU kernel on
-        # NCHW maps, forward and backward (the pooling was ~45 % of the loss's time).
-        rows = t[..., :-2] + t[..., 1:-1] + t[..., 2:]
-        return (rows[..., :-2, :] + rows[..., 1:-1, :] + rows[..., 2:, :]) / (SSIM_WINDOW * SSIM_WINDOW)
-
-    mu_x = pool(x)
-    mu_y = pool(y)
-    sigma_x = pool(x * x) - mu_x * mu_x
-    sigma_y = pool(y * y) - mu_y * mu_y
-    sigma_xy = pool(x * y) - mu_x * mu_y
+    mu_x = box_mean3(x)
+    mu_y = box_mean3(y)
+    sigma_x = box_mean3(x * x) - mu_x * mu_x
+    sigma_y = box_mean3(y * y) - mu_y * mu_y
+    sigma_xy = box_mean3(x * y) - mu_x * mu_y
     numerator = (2 * mu_x * mu_y + SSIM_C1) * (2 * sigma_xy + SSIM_C2)
     denominator = (mu_x * mu_x + mu_y * mu_y + SSIM_C1) * (sigma_x + sigma_y + SSIM_C2)
     term = ((1 - numerator / denominator) / 2).clamp(0, 1)
