@@ -17,7 +17,8 @@ Cases (float32, each pair checked for agreement before timing; medians of blocke
     autograd); the encoders' instance norm: torch's on a contiguous and on a channels-last input
     vs ``raft_msf.model.encoder.InstanceNorm2d`` on a channels-last input; the encoders (fnet on
     both images + cnet) of the release-size model contiguous vs channels-last, eval without
-    autograd and training-mode forward + backward;
+    autograd and training-mode forward + backward; fnet on the image pair channels-last as one
+    batch of 2 vs image by image (what the model's inference runs);
   * the convolution share of one release-formulation inference call of the release-size model
     (10 iterations, torch.profiler): total / convolution time bounds any float32 speed-up that
     leaves the (shared) convolutions as they are.
@@ -40,6 +41,7 @@ from release import release_formulation, release_gru_step, release_norm, release
 from raft_msf.losses._utils import channel_norm  # noqa: E402
 from raft_msf.model import RAFTMSF, SepConvGRU, convex_upsample, load_config  # noqa: E402
 from raft_msf.model.encoder import InstanceNorm2d  # noqa: E402
+from raft_msf.model.raft_msf import _run_channels_last  # noqa: E402
 
 CL = torch.channels_last
 
@@ -172,6 +174,13 @@ def layout_cases(config, h, w, min_run_time):
             torch.testing.assert_close(b, a, rtol=1e-3, atol=1e-3)
         fwd = {name: _ms(lambda: encoders(layout), min_run_time)
                for name, layout in (("contiguous", torch.contiguous_format), ("channels-last", CL))}
+        pair_cl = pair.contiguous(memory_format=CL)
+        fnet_runs = (("batch of 2", lambda: model.fnet(pair_cl).contiguous()),
+                     ("image by image (the model's)", lambda: _run_channels_last(model.fnet, pair)))
+        torch.testing.assert_close(fnet_runs[1][1](), fnet_runs[0][1](), rtol=1e-4, atol=1e-4)
+        for impl, fn in fnet_runs:
+            rows.append({"case": f"fnet on the pair, channels-last {h}x{w}", "impl": impl,
+                         "fwd_ms": _ms(fn, min_run_time), "fwd_bwd_ms": None})
     model.train()  # batch norm in training mode, as in a training step
     both = {name: _ms(lambda: train_step(layout), min_run_time)
             for name, layout in (("contiguous", torch.contiguous_format), ("channels-last", CL))}

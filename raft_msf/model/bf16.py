@@ -13,11 +13,12 @@ from __future__ import annotations
 
 import copy
 import functools
-import itertools
-from typing import Any, Optional, Tuple
+from typing import Any
 
 import torch
 from torch import Tensor, nn
+
+from .derived import DerivedCopy
 
 __all__ = ["cpu_has_native_bf16", "Bf16Runner"]
 
@@ -69,28 +70,20 @@ def _to_float(value: Any) -> Any:
     return _map_tuples(_leaf_to_float, value)
 
 
+def _bf16_channels_last_copy(module: nn.Module) -> nn.Module:
+    return copy.deepcopy(module).to(torch.bfloat16, memory_format=torch.channels_last)
+
+
 class Bf16Runner:
     """Calls a bfloat16 channels-last copy of ``module`` on float32 inputs; returns float32 contiguous outputs."""
 
     def __init__(self, module: nn.Module):
         self.module = module
-        self._key: Optional[Tuple] = None
-        self._copy: Optional[nn.Module] = None
-
-    def _state_key(self) -> Tuple:
-        tensors = itertools.chain(self.module.parameters(), self.module.buffers())
-        # Inference tensors (made under inference_mode) have no version counter: storage only.
-        return tuple((t.data_ptr(), None if t.is_inference() else t._version) for t in tensors) + (
-            self.module.training,)
+        self._copy = DerivedCopy(module, _bf16_channels_last_copy)
 
     def copy(self) -> nn.Module:
         """The bf16 channels-last copy, rebuilt if the original changed since the last call."""
-        key = self._state_key()
-        if self._copy is None or key != self._key:
-            with torch.inference_mode(False), torch.no_grad():  # plain tensors: usable outside inference_mode too
-                self._copy = copy.deepcopy(self.module).to(torch.bfloat16, memory_format=torch.channels_last)
-            self._key = key
-        return self._copy
+        return self._copy.get()
 
     def __call__(self, *args: Any) -> Any:
         return self.call("forward", *args)

@@ -11,13 +11,14 @@ channels-last (the model's float32 CPU inference does, see RAFTMSF._channels_las
 
 from __future__ import annotations
 
-from typing import Literal, Sequence
+import copy
+from typing import List, Literal, Sequence, Tuple
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-__all__ = ["NormKind", "InstanceNorm2d", "make_norm", "ResidualBlock", "BasicEncoder"]
+__all__ = ["NormKind", "InstanceNorm2d", "make_norm", "ResidualBlock", "BasicEncoder", "fold_batch_norms"]
 
 NormKind = Literal["instance", "batch", "group", "none"]
 
@@ -115,3 +116,52 @@ class BasicEncoder(nn.Module):
         x = self.relu1(self.norm1(self.conv1(x)))
         x = self.layer3(self.layer2(self.layer1(x)))
         return self.conv2(x)
+
+
+def _conv_norm_pairs(encoder: BasicEncoder) -> List[Tuple[nn.Module, str, nn.Conv2d]]:
+    """(owner, norm attribute or index, conv before that norm) for every norm of the encoder."""
+    pairs: List[Tuple[nn.Module, str, nn.Conv2d]] = [(encoder, "norm1", encoder.conv1)]
+    for block in encoder.modules():
+        if isinstance(block, ResidualBlock):
+            pairs += [(block, "norm1", block.conv1), (block, "norm2", block.conv2)]
+            if block.downsample is not None:
+                pairs.append((block.downsample, "1", block.downsample[0]))
+    return pairs
+
+
+def _foldable(norm: nn.Module) -> bool:
+    return isinstance(norm, nn.BatchNorm2d) and norm.track_running_stats and norm.running_mean is not None
+
+
+def fold_batch_norms(encoder: BasicEncoder) -> BasicEncoder:
+    """An inference copy of an eval-mode encoder with each batch norm folded into the conv before it.
+
+    In eval mode a batch norm with running statistics is a per-channel affine map,
+    y = (x - mean) * s + beta with s = gamma / sqrt(var + eps), so conv + norm is one conv with
+    weight W * s and bias (b - mean) * s + beta: the same result up to float rounding, one pass
+    over the map fewer per norm (the context encoder: 15 norms). Other norms (instance, group:
+    statistics of the input) are kept. Returns ``encoder`` itself when it has nothing to fold.
+
+    Raises:
+        ValueError: the encoder is in training mode (its batch norms use batch statistics).
+    """
+    if encoder.training:
+        raise ValueError("fold_batch_norms needs an encoder in eval mode (training-mode batch norm uses batch statistics)")
+    if not any(_foldable(getattr(owner, attr)) for owner, attr, _ in _conv_norm_pairs(encoder)):
+        return encoder
+    folded = copy.deepcopy(encoder)
+    with torch.no_grad():
+        for owner, attr, conv in _conv_norm_pairs(folded):
+            norm = getattr(owner, attr)
+            if not _foldable(norm):
+                continue
+            scale = torch.rsqrt(norm.running_var + norm.eps)
+            if norm.weight is not None:
+                scale = scale * norm.weight
+            bias = -norm.running_mean * scale if conv.bias is None else (conv.bias - norm.running_mean) * scale
+            if norm.bias is not None:
+                bias = bias + norm.bias
+            conv.weight.mul_(scale.view(-1, 1, 1, 1))
+            conv.bias = nn.Parameter(bias, requires_grad=False)
+            setattr(owner, attr, nn.Identity())
+    return folded

@@ -29,7 +29,8 @@ from ..geometry import KITTI_BASELINE_M, MAX_DISP_FRACTION, check_intrinsics, sc
 from ..ops import AlternateCorrBlock, CorrBlock, project_scene_flow
 from .bf16 import Bf16Runner, cpu_has_native_bf16
 from .config import DispInit, MaskInit, RAFTMSFConfig
-from .encoder import BasicEncoder
+from .derived import DerivedCopy
+from .encoder import BasicEncoder, fold_batch_norms
 from .update import UpdateBlock
 from .upsample import UpsamplePadding, convex_upsample
 
@@ -81,8 +82,16 @@ class _DispInitHead(nn.Module):
 
 
 def _run_channels_last(encoder, x: Tensor) -> Tensor:
-    """encoder(x) with x (and so every layer) channels-last; the result contiguous again."""
-    return encoder(x.contiguous(memory_format=torch.channels_last)).contiguous()
+    """encoder(x) image by image, each channels-last (and so every layer); the result contiguous again.
+
+    Image by image because the full-resolution layers of a batch outgrow the cache: the
+    64-channel 1/2-resolution maps of two 256x832 images take 27 MiB each, one image's half
+    that, and fnet on a pair ran 1.15-1.25x faster per image (AMD EPYC, 32 MiB L3, 2 threads;
+    README "Speed"). The result is the same: in eval mode every norm of the encoders is per
+    image (instance norm, or batch norm with its running statistics).
+    """
+    parts = [encoder(image.contiguous(memory_format=torch.channels_last)).contiguous() for image in x.split(1)]
+    return parts[0] if len(parts) == 1 else torch.cat(parts, dim=0)
 
 
 class RAFTMSF(nn.Module):
@@ -172,7 +181,12 @@ class RAFTMSF(nn.Module):
         if not self._native_bf16(like):
             call = module if method == "forward" else getattr(module, method)
             if name in ("fnet", "cnet") and self._channels_last(like):
-                return functools.partial(_run_channels_last, call)
+                if torch.compiler.is_compiling():  # the copy's cache key (version counters) is not traceable
+                    return functools.partial(_run_channels_last, call)
+                copies = self.__dict__.setdefault("_folded_encoders", {})
+                if name not in copies or copies[name].module is not module:
+                    copies[name] = DerivedCopy(module, fold_batch_norms)
+                return functools.partial(_run_channels_last, copies[name].get())
             return call
         runners = self.__dict__.setdefault("_bf16_runners", {})
         if name not in runners or runners[name].module is not module:
@@ -183,6 +197,10 @@ class RAFTMSF(nn.Module):
 
     def _channels_last(self, like: Tensor) -> bool:
         """The encoders run channels-last in this call: float32 CPU inference (no autograd, no autocast, not the bf16 path).
+
+        They also run image by image (:func:`_run_channels_last`) and with the context encoder's
+        batch norms folded into its convolutions (:func:`~raft_msf.model.encoder.fold_batch_norms`,
+        a copy rebuilt whenever the weights change).
 
         oneDNN's channels-last convolutions are faster on CPUs for these layers (1.1-1.5x per
         layer, encoders 1.35x at 256x832, AMD EPYC; benchmarks/model_ops.py), and the encoders'

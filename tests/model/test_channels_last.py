@@ -38,3 +38,52 @@ def test_same_estimate_as_the_contiguous_encoders():
         want = model(img1, img2, K)
     for a, b in zip(got.flow + got.disp + got.sf, want.flow + want.disp + want.sf):
         torch.testing.assert_close(a, b, rtol=1e-3, atol=1e-3)
+
+
+def test_encoders_run_image_by_image_with_the_batched_result():
+    model = tiny_model().eval()
+    img1, img2 = smooth_pair(2, 32, 64)
+    batches = {"fnet": [], "cnet": []}
+    hooks = [getattr(model, name).register_forward_pre_hook(lambda m, args, name=name: batches[name].append(args[0].shape[0]))
+             for name in batches]
+    with torch.no_grad():
+        model(img1, img2, intrinsics(2, 32, 64))
+    for hook in hooks:
+        hook.remove()
+    assert batches == {"fnet": [1, 1, 1, 1], "cnet": [1, 1]}  # fnet on [img1, img2] (4 images), cnet on img1
+    pair = torch.cat([img1, img2])
+    with torch.no_grad():
+        for encoder in (model.fnet, model.cnet):  # instance norm; batch norm with running statistics
+            got = raft_msf_module._run_channels_last(encoder, pair)
+            assert got.is_contiguous() and got.shape[0] == 4
+            torch.testing.assert_close(got, encoder(pair.contiguous(memory_format=torch.channels_last)),
+                                       rtol=1e-5, atol=1e-5)
+
+
+def test_inference_runs_a_folded_context_encoder_rebuilt_when_the_weights_change():
+    model = tiny_model().eval()
+    img1, img2 = smooth_pair(1, 32, 64)
+    K = intrinsics(1, 32, 64)
+    with torch.no_grad():
+        for m in model.cnet.modules():
+            if isinstance(m, torch.nn.BatchNorm2d):
+                m.running_mean.uniform_(-0.5, 0.5)
+                m.running_var.uniform_(0.5, 2.0)
+
+    def run():
+        with torch.no_grad():
+            got = model(img1, img2, K).flow[-1]
+            with mock.patch.object(raft_msf_module.RAFTMSF, "_channels_last", lambda self, like: False):
+                want = model(img1, img2, K).flow[-1]  # contiguous, unfolded
+        return got, want
+
+    got, want = run()
+    torch.testing.assert_close(got, want, rtol=1e-3, atol=1e-3)
+    folded = model._folded_encoders["cnet"].get()
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in folded.modules())
+    assert model._folded_encoders["fnet"].get() is model.fnet  # instance norms: nothing to fold
+    with torch.no_grad():
+        model.cnet.norm1.running_mean.add_(3.0)  # a changed statistic must reach the folded copy
+    got2, want2 = run()
+    torch.testing.assert_close(got2, want2, rtol=1e-3, atol=1e-3)
+    assert not torch.allclose(got2, got)

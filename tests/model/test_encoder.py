@@ -3,7 +3,7 @@ import torch
 from torch import nn
 
 from raft_msf.model import BasicEncoder, ResidualBlock
-from raft_msf.model.encoder import InstanceNorm2d
+from raft_msf.model.encoder import InstanceNorm2d, fold_batch_norms
 
 
 @pytest.mark.parametrize("norm", ["instance", "batch", "group", "none"])
@@ -74,3 +74,50 @@ def test_encoder_keeps_the_channels_last_layout():
             want = enc(x)
         assert out.is_contiguous(memory_format=torch.channels_last)
         torch.testing.assert_close(out, want, rtol=1e-4, atol=1e-4)
+
+
+def _trained_batch_norms(enc: BasicEncoder, seed: int = 0) -> BasicEncoder:
+    """Non-trivial running statistics and affine parameters in every batch norm."""
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for m in enc.modules():
+            if isinstance(m, nn.BatchNorm2d):
+                for t, lo, hi in ((m.running_mean, -0.5, 0.5), (m.running_var, 0.3, 3.0), (m.weight, 0.5, 1.5),
+                                  (m.bias, -0.3, 0.3)):
+                    t.copy_(torch.empty(t.shape).uniform_(lo, hi, generator=g))
+    return enc
+
+
+@pytest.mark.parametrize("layout", [torch.contiguous_format, torch.channels_last])
+def test_fold_batch_norms_matches_the_eval_encoder(layout):
+    torch.manual_seed(0)
+    enc = _trained_batch_norms(BasicEncoder(16, "batch", dims=(8, 12, 16))).eval()
+    before = {k: v.clone() for k, v in enc.state_dict().items()}
+    folded = fold_batch_norms(enc)
+    assert not any(isinstance(m, nn.BatchNorm2d) for m in folded.modules())
+    assert sum(isinstance(m, nn.BatchNorm2d) for m in enc.modules()) == 15  # the original is untouched
+    for k, v in enc.state_dict().items():
+        assert torch.equal(v, before[k]), k
+    x = torch.rand(2, 3, 32, 64).contiguous(memory_format=layout)
+    with torch.no_grad():
+        want = enc(x)
+        got = folded(x)
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5 * float(want.abs().max()))
+
+
+def test_fold_batch_norms_in_float64_is_exact_to_rounding():
+    enc = _trained_batch_norms(BasicEncoder(16, "batch", dims=(8, 12, 16))).double().eval()
+    x = torch.rand(1, 3, 32, 64, dtype=torch.float64)
+    with torch.no_grad():
+        torch.testing.assert_close(fold_batch_norms(enc)(x), enc(x), rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("norm", ["instance", "group", "none"])
+def test_fold_batch_norms_keeps_other_norms(norm):
+    enc = BasicEncoder(16, norm, dims=(8, 12, 16)).eval()
+    assert fold_batch_norms(enc) is enc
+
+
+def test_fold_batch_norms_refuses_training_mode():
+    with pytest.raises(ValueError, match="eval mode"):
+        fold_batch_norms(BasicEncoder(16, "batch", dims=(8, 12, 16)))
