@@ -80,6 +80,19 @@ class GRUContext(NamedTuple):
     vertical: GRUPass
 
 
+def _tanh_(x: Tensor) -> Tensor:
+    """tanh in place (no autograd); float32 as 2 sigmoid(2x) - 1.
+
+    In float32 that is within 2e-7 of torch.tanh and about 4x faster where torch.tanh is not
+    vectorised (1.04 vs 0.25 ms for 128 x 32 x 104, AMD EPYC, torch 2.13, 2 threads;
+    benchmarks/README.md). Other dtypes keep torch's tanh: in bfloat16 the rounding of
+    sigmoid(2x) near 0.5 would cost 2^-8 absolute.
+    """
+    if x.dtype != torch.float32:
+        return x.tanh_()
+    return x.mul_(2.0).sigmoid_().mul_(2.0).sub_(1.0)
+
+
 class SepConvGRU(nn.Module):
     """Separable convolutional GRU (RAFT): a 1x5 pass then a 5x1 pass, each
     z = sigma(conv_z[h, x]), r = sigma(conv_r[h, x]), q = tanh(conv_q[r*h, x]), h = (1 - z) h + z q,
@@ -92,6 +105,8 @@ class SepConvGRU(nn.Module):
     [h, motion] only: a third fewer multiply-adds per iteration at the release's sizes, the
     same result up to float reassociation. z and r come from one convolution (conv_z's and
     conv_r's weights stacked along the output channels), the update is ``torch.lerp(h, q, z)``.
+    Without autograd, r * h is written into the hidden part of the [h, motion] input in place
+    and tanh is computed as 2 sigmoid(2x) - 1 (:func:`_tanh_`, within 2e-7).
     The parameters stay the six separate convs (the released state-dict layout).
     """
 
@@ -135,9 +150,15 @@ class SepConvGRU(nn.Module):
 
     def _pass(self, h: Tensor, motion: Tensor, p: GRUPass) -> Tensor:
         padding = (p.weight_q.shape[-2] // 2, p.weight_q.shape[-1] // 2)
-        zr = torch.sigmoid(F.conv2d(torch.cat([h, motion], dim=1), p.weight_zr, padding=padding) + p.context_zr)
+        x = torch.cat([h, motion], dim=1)
+        # in place on the convolutions' fresh outputs (no new map per step; the same values)
+        zr = F.conv2d(x, p.weight_zr, padding=padding).add_(p.context_zr).sigmoid_()
         z, r = zr.split(self.hidden_dim, dim=1)
-        q = torch.tanh(F.conv2d(torch.cat([r * h, motion], dim=1), p.weight_q, padding=padding) + p.context_q)
+        if torch.is_grad_enabled():  # the zr convolution keeps x for its backward
+            q = torch.tanh(F.conv2d(torch.cat([r * h, motion], dim=1), p.weight_q, padding=padding).add_(p.context_q))
+        else:  # x is free again: its hidden part becomes r * h in place
+            x[:, :self.hidden_dim].mul_(r)
+            q = _tanh_(F.conv2d(x, p.weight_q, padding=padding).add_(p.context_q))
         return torch.lerp(h, q, z)
 
     def step(self, h: Tensor, motion: Tensor, context: GRUContext) -> Tensor:

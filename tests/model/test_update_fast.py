@@ -110,3 +110,25 @@ def test_input_checks_and_gru_trace_without_graph_breaks():
     with torch.no_grad():
         traced = torch._dynamo.explain(gru)(torch.rand(1, 8, 2, 2), torch.rand(1, 24, 2, 2))
     assert traced.graph_break_count == 0, [b.reason for b in traced.break_reasons]
+
+
+@pytest.mark.parametrize("dtype,atol", [(torch.float32, 2e-7), (torch.float64, 0.0), (torch.bfloat16, 0.0)])
+def test_inference_tanh_within_its_bound(dtype, atol):
+    from raft_msf.model.update import _tanh_
+
+    x = torch.linspace(-12, 12, 100_001, dtype=torch.float64).to(dtype)
+    want = torch.tanh(x)
+    got = _tanh_(x.clone())
+    assert (got.double() - want.double()).abs().max().item() <= atol  # float64 and bf16 keep torch's tanh
+
+
+def test_inference_step_leaves_its_inputs_alone():
+    gru = SepConvGRU(hidden_dim=16, input_dim=24, context_dim=8)
+    h = torch.tanh(torch.randn(2, 16, 7, 9))
+    motion = torch.randn(2, 16, 7, 9)
+    context = gru.prepare(torch.randn(2, 8, 7, 9))
+    h0, m0 = h.clone(), motion.clone()
+    with torch.no_grad():
+        got = gru.step(h, motion, context)
+    assert torch.equal(h, h0) and torch.equal(motion, m0)
+    assert_close(got, gru.step(h, motion, context).detach(), scale=5)  # the autograd path
