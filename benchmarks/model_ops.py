@@ -18,7 +18,9 @@ Cases (float32, each pair checked for agreement before timing; medians of blocke
     vs ``raft_msf.model.encoder.InstanceNorm2d`` on a channels-last input; the encoders (fnet on
     both images + cnet) of the release-size model contiguous vs channels-last, eval without
     autograd and training-mode forward + backward; fnet on the image pair channels-last as one
-    batch of 2 vs image by image (what the model's inference runs);
+    batch of 2 vs image by image (what the model's inference runs); the context encoder with
+    its batch norms vs folded into its convolutions (``fold_batch_norms``, eval); the GRU's
+    tanh of a hidden-state map: torch.tanh vs 2 sigmoid(2x) - 1 in place (no autograd);
   * the convolution share of one release-formulation inference call of the release-size model
     (10 iterations, torch.profiler): total / convolution time bounds any float32 speed-up that
     leaves the (shared) convolutions as they are.
@@ -40,8 +42,9 @@ from release import release_formulation, release_gru_step, release_norm, release
 
 from raft_msf.losses._utils import channel_norm  # noqa: E402
 from raft_msf.model import RAFTMSF, SepConvGRU, convex_upsample, load_config  # noqa: E402
-from raft_msf.model.encoder import InstanceNorm2d  # noqa: E402
+from raft_msf.model.encoder import InstanceNorm2d, fold_batch_norms  # noqa: E402
 from raft_msf.model.raft_msf import _run_channels_last  # noqa: E402
+from raft_msf.model.update import _tanh_  # noqa: E402
 
 CL = torch.channels_last
 
@@ -180,6 +183,18 @@ def layout_cases(config, h, w, min_run_time):
         torch.testing.assert_close(fnet_runs[1][1](), fnet_runs[0][1](), rtol=1e-4, atol=1e-4)
         for impl, fn in fnet_runs:
             rows.append({"case": f"fnet on the pair, channels-last {h}x{w}", "impl": impl,
+                         "fwd_ms": _ms(fn, min_run_time), "fwd_bwd_ms": None})
+        img1_cl = img1.contiguous(memory_format=CL)
+        folded = fold_batch_norms(model.cnet)
+        torch.testing.assert_close(folded(img1_cl), model.cnet(img1_cl), rtol=1e-4, atol=1e-4)
+        for impl, enc in (("batch norms", model.cnet), ("folded (the model's)", folded)):
+            rows.append({"case": f"cnet eval, channels-last {h}x{w}", "impl": impl,
+                         "fwd_ms": _ms(lambda: enc(img1_cl), min_run_time), "fwd_bwd_ms": None})
+        x = torch.randn(1, hd, h8, w8, generator=torch.Generator().manual_seed(4))
+        torch.testing.assert_close(_tanh_(x.clone()), torch.tanh(x), rtol=0, atol=2e-7)
+        for impl, fn in (("torch.tanh", lambda: torch.tanh(x)), ("2 sigmoid(2x) - 1 (the GRU's, in place)",
+                                                               lambda: _tanh_(x.clone()))):
+            rows.append({"case": f"tanh (1, {hd}, {h8}, {w8})", "impl": impl,
                          "fwd_ms": _ms(fn, min_run_time), "fwd_bwd_ms": None})
     model.train()  # batch norm in training mode, as in a training step
     both = {name: _ms(lambda: train_step(layout), min_run_time)

@@ -40,6 +40,10 @@ Usage:
   python benchmarks/model_runtime.py --rounds 5 --paths kernel release
                                                 # noisy host: the sweep 5 times, a ratio per round
                                                 # (its paths back to back), the median reported
+  python benchmarks/model_runtime.py --interleave 7 --paths kernel final bf16 release
+                                                # noisier host: per size one process calls the
+                                                # paths in turn (order rotated), 7 rounds, a ratio
+                                                # per round from calls seconds apart, the median
 Writes benchmarks/results/model_runtime.json (or --out) atomically.
 """
 
@@ -162,9 +166,72 @@ def _case(args: Dict, queue) -> None:
     })
 
 
+def _interleaved_case(args: Dict, queue) -> None:
+    """All paths of one size in one process, called in turn: ``interleave`` rounds of one timed call each.
+
+    Each round calls every path once (the order rotated by one per round) and yields one ratio
+    per path against the release call of the same round, seconds apart, so a host whose speed
+    drifts over minutes changes both sides of a ratio alike. No memory or profile figures here.
+    """
+    import contextlib
+
+    import torch
+
+    import raft_msf
+    from raft_msf.model import RAFTMSF, RAFTMSFConfig, load_config
+    from release import release_formulation
+
+    if args["threads"]:
+        torch.set_num_threads(args["threads"])
+    torch.manual_seed(0)
+    cfg = load_config(args["config"])
+    model = RAFTMSF.from_config(cfg).eval()
+    models = {"bf16": RAFTMSF.from_config(RAFTMSFConfig.from_dict({**cfg.to_dict(), "mixed_precision": True})).eval()}
+    models["bf16"].load_state_dict(model.state_dict())
+    h, w = args["size"]
+    g = torch.Generator().manual_seed(0)
+    img1 = torch.rand(1, 3, h, w, generator=g)
+    img2 = torch.rand(1, 3, h, w, generator=g)
+    f = 721.5 * w / 1242.0
+    K = torch.tensor([[[f, 0.0, (w - 1) / 2], [0.0, f, (h - 1) / 2], [0.0, 0.0, 1.0]]])
+    modes = {"release": release_formulation, "reference": lambda: raft_msf.ops.reference_mode(True)}
+
+    def call(path):
+        with modes.get(path, contextlib.nullcontext)(), torch.inference_mode():
+            return models.get(path, model)(img1, img2, K, iters=args["iters"], final_only=path == "final")
+
+    want = call("release").flow[-1]
+    checks = {}
+    for path in args["paths"]:
+        got = call(path).flow[-1]  # also the warm-up
+        epe, magnitude = float((got - want).norm(dim=1).mean()), float(want.norm(dim=1).mean())
+        checks[path] = {"flow_epe_vs_release_px": round(epe, 5), "flow_mean_magnitude_px": round(magnitude, 3)}
+        if path not in ("bf16", "release") and not epe <= KERNEL_CHECK_RTOL * magnitude:
+            raise AssertionError(f"{path} path disagrees with the release formulation: {checks[path]}")
+    clock = time.process_time if args["cpu_time"] else time.perf_counter
+    times = {path: [] for path in args["paths"]}
+    for rnd in range(args["interleave"]):
+        k = rnd % len(args["paths"])
+        for path in args["paths"][k:] + args["paths"][:k]:
+            t0 = clock()
+            call(path)
+            times[path].append(clock() - t0)
+    ratios = {path: [round(r / t, 3) for r, t in zip(times["release"], times[path])]
+              for path in args["paths"] if path != "release"}
+    queue.put({
+        "size": [h, w], "iters": args["iters"], "interleaved_rounds": args["interleave"],
+        "times_s": {p: [round(t, 4) for t in v] for p, v in times.items()},
+        "median_s": {p: round(statistics.median(v), 4) for p, v in times.items()},
+        "ratio_per_round": ratios,
+        "speedup_vs_release": {p: round(statistics.median(v), 3) for p, v in ratios.items()},
+        "threads": torch.get_num_threads(), "clock": "process_cpu" if args["cpu_time"] else "wall",
+        "check_vs_release": checks,
+    })
+
+
 def _case_or_error(args: Dict, queue) -> None:
     try:
-        _case(args, queue)
+        (_interleaved_case if args.get("interleave") else _case)(args, queue)
     except BaseException as exc:  # reported by the parent, which would otherwise wait forever
         queue.put({"error": f"{type(exc).__name__}: {exc}"})
         raise
@@ -220,6 +287,9 @@ def main(argv: List[str] = None) -> int:
     parser.add_argument("--runs", type=int, default=3, help="timed calls per case (after one warm-up)")
     parser.add_argument("--rounds", type=int, default=1,
                         help="repeat the sweep; ratios are per round (paths back to back), then their median")
+    parser.add_argument("--interleave", type=int, default=0, metavar="N",
+                        help="all paths of a size in one process, N rounds of one call per path in turn; "
+                             "a ratio per round, their median (no memory or profile figures)")
     parser.add_argument("--threads", type=int, default=0, help="torch.set_num_threads (0: torch's default)")
     parser.add_argument("--cpu-time", action="store_true", help="time with process CPU time (needs --threads 1)")
     parser.add_argument("--config", default="raft_msf", help="model preset name or config file")
@@ -233,7 +303,13 @@ def main(argv: List[str] = None) -> int:
         parser.error("--cpu-time needs --threads 1 (CPU time equals wall time only for one thread)")
     if args.rounds < 1:
         parser.error(f"--rounds must be >= 1, got {args.rounds}")
+    if args.interleave < 0:
+        parser.error(f"--interleave must be >= 0, got {args.interleave}")
+    if args.interleave and ("release" not in args.paths or "compiled" in args.paths):
+        parser.error("--interleave needs the release path and does not take compiled")
     sizes = [tuple(int(v) for v in s.lower().split("x")) for s in args.sizes]
+    if args.interleave:
+        return _main_interleaved(args, sizes)
     results = []
     per_round = {}  # (size, path) -> the ratio to release of each round
     for rnd in range(args.rounds):
@@ -265,12 +341,36 @@ def main(argv: List[str] = None) -> int:
                   f"over {len(values)} rounds {values}", flush=True)
     report = {"benchmark": "model_runtime", "config": args.config, "quick": args.quick, "metadata": _metadata(),
               "results": results, "ratios": ratios}
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = args.out.with_name(args.out.name + ".tmp")
-    tmp.write_text(json.dumps(report, indent=2) + "\n")
-    os.replace(tmp, args.out)
-    print(f"wrote {args.out}")
+    _write_report(args.out, report)
     return 0
+
+
+def _main_interleaved(args, sizes) -> int:
+    results, ratios = [], []
+    for size in sizes:
+        case = {"size": size, "paths": list(args.paths), "iters": args.iters, "threads": args.threads,
+                "config": args.config, "cpu_time": args.cpu_time, "interleave": args.interleave}
+        r = _run_case(case)
+        results.append(r)
+        for path, speedup in r["speedup_vs_release"].items():
+            ratios.append({"size": list(size), "path": path, "speedup_vs_release": speedup,
+                           "per_round": r["ratio_per_round"][path]})
+            print(f"{size[0]}x{size[1]} {path} vs release formulation: median {speedup:.2f}x over "
+                  f"{args.interleave} interleaved rounds {r['ratio_per_round'][path]}  "
+                  f"(median {r['median_s'][path]:.3f} s vs {r['median_s']['release']:.3f} s, {r['threads']} threads; "
+                  f"check {r['check_vs_release'][path]})", flush=True)
+    report = {"benchmark": "model_runtime", "mode": "interleaved", "config": args.config, "quick": args.quick,
+              "metadata": _metadata(), "results": results, "ratios": ratios}
+    _write_report(args.out, report)
+    return 0
+
+
+def _write_report(out: Path, report: Dict) -> None:
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".tmp")
+    tmp.write_text(json.dumps(report, indent=2) + "\n")
+    os.replace(tmp, out)
+    print(f"wrote {out}")
 
 
 if __name__ == "__main__":

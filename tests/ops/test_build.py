@@ -98,6 +98,27 @@ def test_model_runtime_benchmark_rounds_report_per_round_ratios(tmp_path):
 
 
 @pytest.mark.slow
+def test_model_runtime_benchmark_interleaved_rounds(tmp_path):
+    """--interleave N: one process per size calls the paths in turn; a ratio per round, their median;
+    each path checked against the release formulation first."""
+    out = _run_benchmark("model_runtime.py", "--quick", "--threads", 1, "--interleave", 3, "--paths", "kernel", "final",
+                         "release", "--out", tmp_path / "i.json", timeout=900)
+    assert "over 3 interleaved rounds" in out
+    report = json.loads((tmp_path / "i.json").read_text())
+    (result,) = report["results"]
+    assert report["mode"] == "interleaved" and all(len(v) == 3 for v in result["times_s"].values())
+    for path in ("kernel", "final"):
+        per_round = result["ratio_per_round"][path]
+        assert min(per_round) <= result["speedup_vs_release"][path] <= max(per_round)
+        assert result["check_vs_release"][path]["flow_epe_vs_release_px"] <= 1e-3 * result["check_vs_release"][path][
+            "flow_mean_magnitude_px"]
+    root = Path(raft_msf.__file__).resolve().parents[1]
+    bad = subprocess.run([sys.executable, str(root / "benchmarks" / "model_runtime.py"), "--quick", "--interleave", "2",
+                          "--paths", "kernel"], capture_output=True, text=True, timeout=120, cwd=root)
+    assert bad.returncode == 2 and "--interleave needs the release path" in bad.stderr
+
+
+@pytest.mark.slow
 def test_warp_ops_benchmark_quick_runs(tmp_path):
     """benchmarks/warp_ops.py --quick checks every case against the reference before timing it and
     records the CPU it ran on."""
