@@ -32,6 +32,9 @@ Method:
   * Before timing, the kernel and bf16 cases run one release-formulation call in the same
     process and record the final full-resolution flow's mean end-point difference to it
     (``check_vs_release``); the kernel path must agree to float tolerance or the case fails.
+    The bf16 case's reference is a float32 model with its weights (until 2026-12-21 late it was
+    the bf16-configured model itself, whose release-formulation call also ran in bf16, so the
+    bf16 EPDs recorded before then, 0.24-0.26 px at 256x832, compare bf16 with bf16).
 
 Usage:
   python benchmarks/model_runtime.py            # 256x832 and 376x1248, 3 runs each, kernel/bf16/release
@@ -115,8 +118,12 @@ def _case(args: Dict, queue) -> None:
         call()
         compile_s = time.perf_counter() - t0
     if args["path"] in ("kernel", "final", "bf16", "compiled"):
+        reference = model
+        if args["path"] == "bf16":  # the float32 release: a float32 model with the same weights
+            reference = RAFTMSF.from_config(load_config(args["config"])).eval()
+            reference.load_state_dict(model.state_dict())
         with release_formulation():
-            want = call(model, False).flow[-1]
+            want = call(reference, False).flow[-1]
         got = call().flow[-1]
         epe = float((got - want).norm(dim=1).mean())
         magnitude = float(want.norm(dim=1).mean())
