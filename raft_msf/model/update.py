@@ -83,9 +83,8 @@ class GRUContext(NamedTuple):
 def _tanh_(x: Tensor) -> Tensor:
     """tanh in place (no autograd); float32 as 2 sigmoid(2x) - 1.
 
-    In float32 that is within 2e-7 of torch.tanh and about 4x faster where torch.tanh is not
-    vectorised (1.04 vs 0.25 ms for 128 x 32 x 104, AMD EPYC, torch 2.13, 2 threads;
-    benchmarks/README.md). Other dtypes keep torch's tanh: in bfloat16 the rounding of
+    In float32 that is within 2e-7 of torch.tanh and was about 4x faster on the AMD EPYC host
+    (torch 2.13, 2 threads; benchmarks/model_ops.py, benchmarks/README.md). Other dtypes keep torch's tanh: in bfloat16 the rounding of
     sigmoid(2x) near 0.5 would cost 2^-8 absolute.
     """
     if x.dtype != torch.float32:
@@ -106,7 +105,7 @@ class SepConvGRU(nn.Module):
     same result up to float reassociation. z and r come from one convolution (conv_z's and
     conv_r's weights stacked along the output channels), the update is ``torch.lerp(h, q, z)``.
     Without autograd, r * h is written into the hidden part of the [h, motion] input in place
-    and tanh is computed as 2 sigmoid(2x) - 1 (:func:`_tanh_`, within 2e-7).
+    and float32 tanh is computed as 2 sigmoid(2x) - 1 (:func:`_tanh_`, within 2e-7).
     The parameters stay the six separate convs (the released state-dict layout).
     """
 
@@ -154,7 +153,9 @@ class SepConvGRU(nn.Module):
         # in place on the convolutions' fresh outputs (no new map per step; the same values)
         zr = F.conv2d(x, p.weight_zr, padding=padding).add_(p.context_zr).sigmoid_()
         z, r = zr.split(self.hidden_dim, dim=1)
-        if torch.is_grad_enabled():  # the zr convolution keeps x for its backward
+        # autograd: the zr convolution keeps x for its backward; torch.compile: inductor, which fuses
+        # these ops itself, computed a wrong estimate with the in-place write into x (torch 2.13)
+        if torch.is_grad_enabled() or torch.compiler.is_compiling():
             q = torch.tanh(F.conv2d(torch.cat([r * h, motion], dim=1), p.weight_q, padding=padding).add_(p.context_q))
         else:  # x is free again: its hidden part becomes r * h in place
             x[:, :self.hidden_dim].mul_(r)
