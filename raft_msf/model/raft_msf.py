@@ -86,7 +86,7 @@ def _run_channels_last(encoder, x: Tensor) -> Tensor:
 
     Image by image because the full-resolution layers of a batch outgrow the cache: the
     64-channel 1/2-resolution maps of two 256x832 images take 27 MiB each, one image's half
-    that, and fnet on a pair ran 1.17-1.27x faster per image (AMD EPYC, 32 MiB L3, 2 threads;
+    that, and fnet on a pair ran 1.06-1.27x faster per image (AMD EPYC, 32 MiB L3, 2 threads;
     benchmarks/model_ops.py, benchmarks/README.md). The result is the same: in eval mode every
     norm of the encoders is per image (instance norm, or batch norm with its running statistics).
     """
