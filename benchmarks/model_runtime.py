@@ -81,6 +81,17 @@ def _rss_mib() -> float:
     return pages * os.sysconf("SC_PAGE_SIZE") / 2**20
 
 
+def _inputs(h: int, w: int):
+    """The timed image pair (uniform noise, seed 0) and KITTI-like intrinsics scaled to width w."""
+    import torch
+
+    g = torch.Generator().manual_seed(0)
+    img1 = torch.rand(1, 3, h, w, generator=g)
+    img2 = torch.rand(1, 3, h, w, generator=g)
+    f = 721.5 * w / 1242.0
+    return img1, img2, torch.tensor([[[f, 0.0, (w - 1) / 2], [0.0, f, (h - 1) / 2], [0.0, 0.0, 1.0]]])
+
+
 def _case(args: Dict, queue) -> None:
     import torch
 
@@ -96,11 +107,7 @@ def _case(args: Dict, queue) -> None:
         cfg = RAFTMSFConfig.from_dict({**cfg.to_dict(), "mixed_precision": True})
     model = RAFTMSF.from_config(cfg).eval()
     h, w = args["size"]
-    g = torch.Generator().manual_seed(0)
-    img1 = torch.rand(1, 3, h, w, generator=g)
-    img2 = torch.rand(1, 3, h, w, generator=g)
-    f = 721.5 * w / 1242.0
-    K = torch.tensor([[[f, 0.0, (w - 1) / 2], [0.0, f, (h - 1) / 2], [0.0, 0.0, 1.0]]])
+    img1, img2, K = _inputs(h, w)
     if args["path"] == "release":
         mode = release_formulation()
     else:
@@ -196,11 +203,7 @@ def _interleaved_case(args: Dict, queue) -> None:
     models = {"bf16": RAFTMSF.from_config(RAFTMSFConfig.from_dict({**cfg.to_dict(), "mixed_precision": True})).eval()}
     models["bf16"].load_state_dict(model.state_dict())
     h, w = args["size"]
-    g = torch.Generator().manual_seed(0)
-    img1 = torch.rand(1, 3, h, w, generator=g)
-    img2 = torch.rand(1, 3, h, w, generator=g)
-    f = 721.5 * w / 1242.0
-    K = torch.tensor([[[f, 0.0, (w - 1) / 2], [0.0, f, (h - 1) / 2], [0.0, 0.0, 1.0]]])
+    img1, img2, K = _inputs(h, w)
     modes = {"release": release_formulation, "reference": lambda: raft_msf.ops.reference_mode(True)}
 
     def call(path):

@@ -104,8 +104,8 @@ class SepConvGRU(nn.Module):
     [h, motion] only: a third fewer multiply-adds per iteration at the release's sizes, the
     same result up to float reassociation. z and r come from one convolution (conv_z's and
     conv_r's weights stacked along the output channels), the update is ``torch.lerp(h, q, z)``.
-    Without autograd, r * h is written into the hidden part of the [h, motion] input in place
-    and float32 tanh is computed as 2 sigmoid(2x) - 1 (:func:`_tanh_`, within 2e-7).
+    In eval mode without autograd, r * h is written into the hidden part of the [h, motion]
+    input in place and float32 tanh is computed as 2 sigmoid(2x) - 1 (:func:`_tanh_`, within 2e-7).
     The parameters stay the six separate convs (the released state-dict layout).
     """
 
@@ -153,9 +153,10 @@ class SepConvGRU(nn.Module):
         # in place on the convolutions' fresh outputs (no new map per step; the same values)
         zr = F.conv2d(x, p.weight_zr, padding=padding).add_(p.context_zr).sigmoid_()
         z, r = zr.split(self.hidden_dim, dim=1)
-        # autograd: the zr convolution keeps x for its backward; torch.compile: inductor, which fuses
-        # these ops itself, computed a wrong estimate with the in-place write into x (torch 2.13)
-        if torch.is_grad_enabled() or torch.compiler.is_compiling():
+        # autograd: the zr convolution keeps x for its backward; training mode: the no-grad passes
+        # of training (the right view's) keep training's float bits; torch.compile: inductor, which
+        # fuses these ops itself, computed a wrong estimate with the in-place write into x (torch 2.13)
+        if torch.is_grad_enabled() or self.training or torch.compiler.is_compiling():
             q = torch.tanh(F.conv2d(torch.cat([r * h, motion], dim=1), p.weight_q, padding=padding).add_(p.context_q))
         else:  # x is free again: its hidden part becomes r * h in place
             x[:, :self.hidden_dim].mul_(r)

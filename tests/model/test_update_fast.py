@@ -25,7 +25,7 @@ def _raft_gru(gru: SepConvGRU, h, x):
 @pytest.mark.parametrize("context_dim", [0, 10, 24])
 @pytest.mark.parametrize("mode", ["grad", "no_grad", "inference"])
 def test_gru_matches_raft(mode, context_dim):
-    gru = SepConvGRU(hidden_dim=16, input_dim=24, context_dim=context_dim)
+    gru = SepConvGRU(hidden_dim=16, input_dim=24, context_dim=context_dim).eval()  # no_grad / inference: the fast step
     h = torch.tanh(torch.randn(2, 16, 7, 9))
     x = torch.randn(2, 24, 7, 9)
     want = _raft_gru(gru, h, x).detach()
@@ -123,7 +123,7 @@ def test_inference_tanh_within_its_bound(dtype, atol):
 
 
 def test_inference_step_leaves_its_inputs_alone():
-    gru = SepConvGRU(hidden_dim=16, input_dim=24, context_dim=8)
+    gru = SepConvGRU(hidden_dim=16, input_dim=24, context_dim=8).eval()
     h = torch.tanh(torch.randn(2, 16, 7, 9))
     motion = torch.randn(2, 16, 7, 9)
     context = gru.prepare(torch.randn(2, 8, 7, 9))
@@ -132,3 +132,18 @@ def test_inference_step_leaves_its_inputs_alone():
         got = gru.step(h, motion, context)
     assert torch.equal(h, h0) and torch.equal(motion, m0)
     assert_close(got, gru.step(h, motion, context).detach(), scale=5)  # the autograd path
+
+
+def test_training_mode_keeps_the_training_step_without_autograd():
+    """Training's no-grad passes (the right view's) compute what the autograd step computes, bit for bit."""
+    gru = SepConvGRU(hidden_dim=16, input_dim=24, context_dim=8)
+    h = torch.tanh(torch.randn(2, 16, 7, 9))
+    motion = torch.randn(2, 16, 7, 9)
+    context = gru.prepare(torch.randn(2, 8, 7, 9))
+    with torch.no_grad():
+        got = gru.step(h, motion, context)
+    assert torch.equal(got, gru.step(h, motion, context).detach())
+    with torch.no_grad():
+        fast = gru.eval().step(h, motion, context)
+    assert not torch.equal(fast, got)  # eval mode takes the fast step (float32 tanh via sigmoid)
+    assert_close(fast, got, scale=5)
