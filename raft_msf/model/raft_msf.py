@@ -94,6 +94,11 @@ def _run_channels_last(encoder, x: Tensor) -> Tensor:
     return parts[0] if len(parts) == 1 else torch.cat(parts, dim=0)
 
 
+def _folded_if_eval(encoder: BasicEncoder) -> BasicEncoder:
+    """The encoder with its batch norms folded (eval mode), or the encoder itself (a sub-module left in training mode)."""
+    return encoder if encoder.training else fold_batch_norms(encoder)
+
+
 class RAFTMSF(nn.Module):
     """RAFT-MSF scene-flow network. Arguments: see :class:`RAFTMSFConfig` (same names, same defaults).
 
@@ -185,7 +190,7 @@ class RAFTMSF(nn.Module):
                     return functools.partial(_run_channels_last, call)
                 copies = self.__dict__.setdefault("_folded_encoders", {})
                 if name not in copies or copies[name].module is not module:
-                    copies[name] = DerivedCopy(module, fold_batch_norms)
+                    copies[name] = DerivedCopy(module, _folded_if_eval)
                 return functools.partial(_run_channels_last, copies[name].get())
             return call
         runners = self.__dict__.setdefault("_bf16_runners", {})

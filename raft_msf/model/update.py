@@ -84,8 +84,8 @@ def _tanh_(x: Tensor) -> Tensor:
     """tanh in place (no autograd); float32 as 2 sigmoid(2x) - 1.
 
     In float32 that is within 2e-7 of torch.tanh and was about 4x faster on the AMD EPYC host
-    (torch 2.13, 2 threads; benchmarks/model_ops.py, benchmarks/README.md). Other dtypes keep torch's tanh: in bfloat16 the rounding of
-    sigmoid(2x) near 0.5 would cost 2^-8 absolute.
+    (torch 2.13, 2 threads; benchmarks/model_ops.py, benchmarks/README.md). Other dtypes keep
+    torch's tanh: in bfloat16 the rounding of sigmoid(2x) near 0.5 would cost 2^-8 absolute.
     """
     if x.dtype != torch.float32:
         return x.tanh_()

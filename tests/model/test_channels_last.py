@@ -87,3 +87,13 @@ def test_inference_runs_a_folded_context_encoder_rebuilt_when_the_weights_change
     got2, want2 = run()
     torch.testing.assert_close(got2, want2, rtol=1e-3, atol=1e-3)
     assert not torch.allclose(got2, got)
+
+
+def test_a_context_encoder_left_in_training_mode_runs_unfolded():
+    model = tiny_model().eval()
+    model.cnet.train()  # batch statistics: nothing to fold, and no error
+    img1, img2 = smooth_pair(1, 32, 64)
+    with torch.no_grad():
+        out = model(img1, img2, intrinsics(1, 32, 64))
+    assert torch.isfinite(out.flow[-1]).all()
+    assert model._folded_encoders["cnet"].get() is model.cnet
