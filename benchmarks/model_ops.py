@@ -6,8 +6,11 @@ Cases (float32, each pair checked for agreement before timing; medians of blocke
   * point norm of a (2, 3, H, W) map: ``raft_msf.losses._utils.channel_norm`` vs the release's
     ``Tensor.norm(p=2, dim=1, keepdim=True)``, forward and forward + backward;
   * convex upsampling of a (B, 4, h, w) map (disparity + scene flow) with a (B, 576, h, w) mask:
-    ``raft_msf.model.convex_upsample`` vs the release's two RAFT-style calls
-    (``benchmarks/release.py``), without autograd (inference) and forward + backward, B = 1 and 2;
+    the fused kernel ``raft_msf.ops.convex_upsample`` (what eval mode runs; a channels-last mask,
+    as the model's mask head gives there, and a contiguous one) and the pure-torch
+    ``raft_msf.ops.reference.convex_upsample`` (what training runs) vs the release's two
+    RAFT-style calls (``benchmarks/release.py``), without autograd (inference) and forward +
+    backward, B = 1 and 2;
   * the GRU's 10 updates of one image pair at the release's widths (hidden, context and motion
     128 channels): ``SepConvGRU.prepare`` once + 10 ``step`` calls vs the release's GRU on
     [context, motion] in every update (``benchmarks/release.py``), without autograd and forward +
@@ -41,7 +44,8 @@ import common  # noqa: E402
 from release import release_formulation, release_gru_step, release_norm, release_upsample  # noqa: E402
 
 from raft_msf.losses._utils import channel_norm  # noqa: E402
-from raft_msf.model import RAFTMSF, SepConvGRU, convex_upsample, load_config  # noqa: E402
+import raft_msf.ops as ops  # noqa: E402
+from raft_msf.model import RAFTMSF, SepConvGRU, load_config  # noqa: E402
 from raft_msf.model.encoder import InstanceNorm2d, fold_batch_norms  # noqa: E402
 from raft_msf.model.raft_msf import _run_channels_last  # noqa: E402
 from raft_msf.model.update import _tanh_  # noqa: E402
@@ -72,17 +76,26 @@ def upsample_cases(h8, w8, min_run_time):
         g = torch.Generator().manual_seed(b)
         x = torch.randn(b, 4, h8, w8, generator=g, requires_grad=True)
         mask = torch.randn(b, 576, h8, w8, generator=g, requires_grad=True)
-        ours = lambda: convex_upsample(x, mask, 8, "replicate")  # noqa: E731
-        rel = lambda: release_upsample(x, mask, 8, "replicate")  # noqa: E731
+        mask_cl = mask.detach().contiguous(memory_format=torch.channels_last).requires_grad_()
+        impls = {
+            "fused kernel, channels-last mask (eval)": lambda: ops.convex_upsample(x, mask_cl, 8, "replicate"),
+            "fused kernel, contiguous mask": lambda: ops.convex_upsample(x, mask, 8, "replicate"),
+            "pure torch (training)": lambda: ops.reference.convex_upsample(x, mask, 8, "replicate"),
+            "RAFT, 2 calls (release)": lambda: release_upsample(x, mask, 8, "replicate"),
+        }
         gout = torch.randn(b, 4, 8 * h8, 8 * w8, generator=g)
+        release = impls["RAFT, 2 calls (release)"]
         with torch.no_grad():
-            torch.testing.assert_close(ours(), rel(), rtol=1e-5, atol=1e-5)
-        for a, r in zip(torch.autograd.grad(ours(), (x, mask), gout), torch.autograd.grad(rel(), (x, mask), gout)):
-            torch.testing.assert_close(a, r, rtol=1e-4, atol=1e-5)
-        for name, fn in (("convex_upsample", ours), ("RAFT, 2 calls (release)", rel)):
+            want = release()
+            for fn in impls.values():
+                torch.testing.assert_close(fn(), want, rtol=1e-5, atol=1e-5)
+        for name, fn in impls.items():
+            inputs = (x, mask_cl if "channels-last" in name else mask)
+            for a, r in zip(torch.autograd.grad(fn(), inputs, gout), torch.autograd.grad(release(), (x, mask), gout)):
+                torch.testing.assert_close(a, r, rtol=1e-4, atol=1e-5)
             with torch.no_grad():
                 fwd = _ms(fn, min_run_time)
-            both = _ms(lambda: torch.autograd.grad(fn(), (x, mask), gout), min_run_time)
+            both = _ms(lambda: torch.autograd.grad(fn(), inputs, gout), min_run_time)
             rows.append({"case": f"convex upsampling B{b} C4 {h8}x{w8}", "impl": name, "fwd_ms": fwd, "fwd_bwd_ms": both})
     return rows
 

@@ -110,6 +110,7 @@ def release_formulation() -> Iterator[None]:
             mock.patch.object(SepConvGRU, "prepare", release_gru_prepare), \
             mock.patch.object(SepConvGRU, "step", release_gru_step), \
             mock.patch.object(raft_msf_model, "convex_upsample", release_upsample), \
+            mock.patch.object(raft_msf_model, "reference_convex_upsample", release_upsample), \
             mock.patch.object(scene_flow_loss_module, "channel_norm", release_norm), \
             mock.patch.object(photometric_loss_module, "box_mean3", release_box_mean3), \
             mock.patch.object(raft_msf_model.RAFTMSF, "_channels_last", lambda self, like: False):

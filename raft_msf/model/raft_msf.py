@@ -27,6 +27,7 @@ from torch.profiler import record_function
 
 from ..geometry import KITTI_BASELINE_M, MAX_DISP_FRACTION, check_intrinsics, scale_intrinsics
 from ..ops import AlternateCorrBlock, CorrBlock, project_scene_flow
+from ..ops.reference import convex_upsample as reference_convex_upsample
 from .bf16 import Bf16Runner, cpu_has_native_bf16
 from .config import DispInit, MaskInit, RAFTMSFConfig
 from .derived import DerivedCopy
@@ -356,8 +357,12 @@ class RAFTMSF(nn.Module):
             with record_function("raft_msf.upsample"):
                 mask = mask.float()
                 pad = cfg.upsample_padding
-                # one call for both maps (the mask is shared; channels are upsampled independently)
-                up = convex_upsample(torch.cat([self._disp_fraction(disp_logit), sf], dim=1), mask, DOWNSAMPLE, pad)
+                # One call for both maps (the mask is shared; channels are upsampled independently).
+                # Eval mode takes the op (the fused CPU kernel); training keeps the pure-torch
+                # formulation, whose backward is the faster one and whose float bits the trained
+                # results were reported with.
+                upsample = reference_convex_upsample if self.training else convex_upsample
+                up = upsample(torch.cat([self._disp_fraction(disp_logit), sf], dim=1), mask, DOWNSAMPLE, pad)
                 disp_up, sf_up = up.split([1, 3], dim=1)
                 flow_up = project_scene_flow(disp_up, sf_up, K, cfg.baseline)[1]
             disps.append(disp_up)

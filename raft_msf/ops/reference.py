@@ -339,3 +339,90 @@ def corr1d_lookup_alt(
 ) -> Tensor:
     """The on-the-fly 1-D lookup: by definition ``corr1d_lookup(corr1d_pyramid(...), coords, radius)``."""
     return corr1d_lookup(corr1d_pyramid(fmap1, fmap2, num_levels, scale), coords, radius)
+
+
+# ------------------------------------------------------------------------------------------------
+# Convex upsampling (RAFT §2.3)
+# ------------------------------------------------------------------------------------------------
+
+__all__ += ["convex_upsample"]
+
+
+def neighbour_patches(x: Tensor, replicate: bool) -> Tensor:
+    """(B, C, h, w) -> (B, C, 9, h*w): the 3x3 neighbourhood of every pixel (row-major k = ky * 3 + kx),
+    zero or (``replicate``) the nearest border value outside the map."""
+    b, c, h, w = x.shape
+    if x.numel() == 0:  # unfold refuses empty maps; the patches of an empty map are empty too
+        return (x.reshape(b, c, 1, h * w) * 0).expand(b, c, 9, h * w)
+    if replicate:
+        patches = F.unfold(F.pad(x, (1, 1, 1, 1), mode="replicate"), kernel_size=3)
+    else:
+        patches = F.unfold(x, kernel_size=3, padding=1)
+    return patches.view(b, c, 9, h * w)
+
+
+def convex_upsample(x: Tensor, mask: Tensor, factor: int = 8, padding: str = "zeros") -> Tensor:
+    """RAFT's convex upsampling: each output sub-pixel is a softmax-weighted mix of a 3x3 neighbourhood.
+
+    Args:
+        x: (B, C, h, w) low-resolution map.
+        mask: (B, 9 * factor**2, h, w) logits; channel k * factor**2 + i * factor + j weighs
+            neighbour k (row-major 3x3, offsets ky - 1, kx - 1) for sub-pixel (i, j).
+        factor: upsampling factor.
+        padding: ``"zeros"`` (RAFT) or ``"replicate"`` (the nearest border value).
+
+    Returns:
+        (B, C, factor * h, factor * w), contiguous; output pixel (factor * y + i, factor * x + j)
+        is sum_k softmax_k(mask[:, k, i, j, y, x]) * x[:, :, y + ky - 1, x + kx - 1]. Its
+        backward is :class:`_NeighbourMix`'s (the training path of the model).
+    """
+    b, c, h, w = x.shape
+    ff, hw = factor * factor, h * w
+    weights = torch.softmax(mask.reshape(b, 9, ff, hw), dim=1)
+    up = _NeighbourMix.apply(weights, neighbour_patches(x, padding == "replicate"))  # (B, C, f*f, h*w)
+    return up.view(b, c, factor, factor, h, w).permute(0, 1, 4, 2, 5, 3).reshape(b, c, factor * h, factor * w)
+
+
+def _mix(weights: Tensor, patches: Tensor) -> Tensor:
+    """sum_k weights[:, k] * patches[:, :, k]: (B, 9, S, P) x (B, C, 9, P) -> (B, C, S, P), 9 multiply-adds."""
+    up = weights[:, None, 0] * patches[:, :, 0, None]
+    for k in range(1, weights.shape[1]):
+        up.addcmul_(weights[:, None, k], patches[:, :, k, None])
+    return up
+
+
+class _NeighbourMix(torch.autograd.Function):
+    """:func:`_mix` with its adjoint written out the same way (one product and sum per neighbour).
+
+    RAFT's broadcast product of (B, 1, 9, f, f, h, w) and (B, C, 9, 1, 1, h, w) summed over dim 2,
+    and an einsum (a batched matmul of tiny matrices), give the same values but are slower
+    forward and backward (benchmarks/model_ops.py).
+    """
+
+    @staticmethod
+    def forward(ctx, weights: Tensor, patches: Tensor) -> Tensor:
+        ctx.save_for_backward(weights, patches)
+        return _mix(weights, patches)
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):
+        weights, patches = ctx.saved_tensors
+        if torch.is_grad_enabled():  # create_graph=True: the same sums as differentiable contractions
+            return (torch.einsum("bcsp,bckp->bksp", grad, patches) if ctx.needs_input_grad[0] else None,
+                    torch.einsum("bcsp,bksp->bckp", grad, weights) if ctx.needs_input_grad[1] else None)
+        grad = grad.contiguous()
+        neighbours, channels = weights.shape[1], patches.shape[1]
+        grad_weights = grad_patches = None
+        # In-place updates of the (strided) neighbour slices; no out= into them, which torch.compile
+        # cannot trace.
+        if ctx.needs_input_grad[0]:  # d/dw[:, k] = sum_c grad[:, c] * patches[:, c, k]: multiply-adds over c
+            grad_weights = torch.zeros_like(weights)
+            for k in range(neighbours):
+                for c in range(channels):
+                    grad_weights[:, k].addcmul_(grad[:, c], patches[:, c, k, None])
+        if ctx.needs_input_grad[1]:  # d/dpatches[:, :, k] = sum_s grad[:, :, s] * w[:, k, s]
+            grad_patches = torch.empty_like(patches)
+            for i in range(grad.shape[0]):  # per sample: the (C, S, P) product stays smaller
+                for k in range(neighbours):
+                    grad_patches[i, :, k].copy_((grad[i] * weights[i, None, k]).sum(dim=1))
+        return grad_weights, grad_patches

@@ -6,6 +6,7 @@ import torch.nn.functional as F
 from raft_msf.losses.smoothness import edge_aware_smoothness
 from raft_msf.model import RAFTMSF, convex_upsample
 from raft_msf.model.upsample import BILINEAR_MIN_WEIGHT, bilinear_mask_logits
+from raft_msf.ops import reference
 
 
 def naive_convex_upsample(x, mask, factor, padding="zeros"):
@@ -55,14 +56,16 @@ def test_gradient_to_one_input_only_and_second_derivatives():
     x = torch.randn(2, 3, 2, 3, dtype=torch.float64)
     mask = torch.randn(2, 9 * 4, 2, 3, dtype=torch.float64)
     g = torch.randn(2, 3, 4, 6, dtype=torch.float64)
-    for wants in ((True, False), (False, True)):
-        a, m = x.clone().requires_grad_(wants[0]), mask.clone().requires_grad_(wants[1])
-        (got,) = torch.autograd.grad(convex_upsample(a, m, 2), [t for t in (a, m) if t.requires_grad], g)
-        a2, m2 = x.clone().requires_grad_(wants[0]), mask.clone().requires_grad_(wants[1])
-        (want,) = torch.autograd.grad(naive_convex_upsample(a2, m2, 2), [t for t in (a2, m2) if t.requires_grad], g)
-        torch.testing.assert_close(got, want)
+    # the op (the fused kernel, first order) and the pure-torch formulation that training runs
+    for upsample in (convex_upsample, reference.convex_upsample):
+        for wants in ((True, False), (False, True)):
+            a, m = x.clone().requires_grad_(wants[0]), mask.clone().requires_grad_(wants[1])
+            (got,) = torch.autograd.grad(upsample(a, m, 2), [t for t in (a, m) if t.requires_grad], g)
+            a2, m2 = x.clone().requires_grad_(wants[0]), mask.clone().requires_grad_(wants[1])
+            (want,) = torch.autograd.grad(naive_convex_upsample(a2, m2, 2), [t for t in (a2, m2) if t.requires_grad], g)
+            torch.testing.assert_close(got, want)
     a, m = x.clone().requires_grad_(), mask.clone().requires_grad_()
-    assert torch.autograd.gradgradcheck(lambda u, v: convex_upsample(u, v, 2), (a, m))
+    assert torch.autograd.gradgradcheck(lambda u, v: reference.convex_upsample(u, v, 2), (a, m))
 
 
 def test_replicate_padding_keeps_a_constant_field_constant_to_the_border():

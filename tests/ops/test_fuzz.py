@@ -62,6 +62,8 @@ COVERAGE = {
     # run-time ISA dispatch of the vectorised lookup
     "_cpu_capability": "test_fuzz_cpu_capability", "_cpu_capabilities": "test_fuzz_cpu_capability",
     "_set_cpu_capability": "test_fuzz_cpu_capability",
+    # convex upsampling (the private backward runs through the public op's autograd)
+    "convex_upsample": "test_fuzz_convex_upsample", "_convex_upsample_backward": "test_fuzz_convex_upsample",
 }
 
 
@@ -518,6 +520,110 @@ def test_fuzz_buffer_cache(data):
 
 
 # ------------------------------------------------------------------------------------------------
+# convex upsampling
+# ------------------------------------------------------------------------------------------------
+
+# |kernel - reference| of an output, relative to the largest finite |x| of its 3x3 neighbourhood
+# (an output is a convex combination of those 9 values: a few ulp of it is rounding)
+CONVEX_TOL = {torch.float32: 5e-6, torch.float64: 1e-13}
+
+
+def _sprinkle(data, t: torch.Tensor, label: str) -> torch.Tensor:
+    """t with up to 6 entries replaced by values of SPECIAL."""
+    n = t.numel()
+    if n and data.draw(st.booleans(), label=f"{label} specials"):
+        values = data.draw(st.lists(st.sampled_from(SPECIAL), min_size=1, max_size=min(n, 6)), label=f"{label} vals")
+        where = data.draw(st.lists(st.integers(0, n - 1), min_size=len(values), max_size=len(values)),
+                          label=f"{label} idx")
+        flat = t.view(-1)
+        for i, v in zip(where, values):
+            flat[i] = v
+    return t
+
+
+def _neighbourhood_scale(x: torch.Tensor, factor: int) -> torch.Tensor:
+    """(B, C, f h, f w): the largest finite |x| among the 3x3 neighbours of each output's cell."""
+    finite = torch.where(torch.isfinite(x), x.abs(), torch.zeros_like(x))
+    local = torch.nn.functional.max_pool2d(finite, 3, stride=1, padding=1)
+    return local.repeat_interleave(factor, 2).repeat_interleave(factor, 3)
+
+
+def _same_pattern(actual: torch.Tensor, expected: torch.Tensor, what: str) -> None:
+    assert torch.equal(actual.isnan(), expected.isnan()), f"{what}: NaN in other places"
+    assert torch.equal(actual.isinf(), expected.isinf()), f"{what}: infinities in other places"
+    assert torch.equal(actual[actual.isinf()], expected[expected.isinf()]), f"{what}: infinities of other signs"
+
+
+@FUZZ
+@given(data=st.data())
+def test_fuzz_convex_upsample(data):
+    g = _gen(data)
+    dtype = data.draw(st.sampled_from(DTYPES), label="dtype")
+    factor = data.draw(st.sampled_from([1, 2, 3, 4, 8]), label="factor")
+    padding = data.draw(st.sampled_from(["zeros", "replicate"]), label="padding")
+    b, c = data.draw(st.integers(0, 2), label="b"), data.draw(st.integers(0, 3), label="c")
+    h, w = data.draw(st.integers(0, 5), label="h"), data.draw(st.integers(0, 6), label="w")
+    logit_scale = data.draw(st.sampled_from([1.0, 10.0, 80.0, 1e4]), label="logit scale")
+    x = _sprinkle(data, torch.randn(b, c, h, w, generator=g, dtype=dtype), "x")
+    mask = _sprinkle(data, logit_scale * torch.randn(b, 9 * factor * factor, h, w, generator=g, dtype=dtype), "mask")
+    x, mask = _layout(data, x), _layout(data, mask)
+    isa = data.draw(st.sampled_from(ops.supported_cpu_capabilities()), label="isa")
+    replicate = padding == "replicate"
+
+    with ops.cpu_capability_scope(isa):
+        out = ops.convex_upsample(x, mask, factor, padding)
+        direct = _ops.convex_upsample(x, mask, factor, replicate)
+        before = torch.get_num_threads()
+        try:
+            torch.set_num_threads(1)
+            single = ops.convex_upsample(x, mask, factor, padding)
+        finally:
+            torch.set_num_threads(before)
+    ref = reference.convex_upsample(x, mask, factor, padding)
+    assert out.shape == (b, c, factor * h, factor * w) and out.dtype == dtype and out.is_contiguous()
+    for other, what in ((direct, "the registered op"), (single, "1 thread")):
+        assert torch.equal(out.nan_to_num(1.5), other.nan_to_num(1.5)) and torch.equal(out.isnan(), other.isnan()), \
+            f"{what}: other bits"
+
+    # values: the reference's, NaN / Inf in the same places
+    _same_pattern(out, ref, "output")
+    finite_inputs = bool(torch.isfinite(x).all() and torch.isfinite(mask).all())
+    if finite_inputs:
+        assert torch.isfinite(out).all(), "finite inputs, non-finite output"
+    if out.numel():
+        both = torch.isfinite(ref)
+        err = (out - ref).abs()[both]
+        bound = (CONVEX_TOL[dtype] * _neighbourhood_scale(x, factor))[both]
+        assert (err <= bound).all(), f"output: max error {(err - bound).max().item():.3g} over the bound ({isa})"
+
+    # gradients: the reference's where the inputs are finite; never a crash otherwise
+    leaves = _leaves([x, mask])
+    up = ops.convex_upsample(*leaves, factor, padding)
+    upstream = torch.randn(up.shape, generator=g, dtype=dtype)
+    gx, gm = torch.autograd.grad(up, leaves, upstream)
+    assert gx.shape == x.shape and gm.shape == mask.shape
+    if finite_inputs and up.numel():
+        ref_leaves = _leaves([x, mask])
+        rx, rm = torch.autograd.grad(reference.convex_upsample(*ref_leaves, factor, padding), ref_leaves, upstream)
+        big_x, big_g = x.abs().max().item(), upstream.abs().max().item()
+        rel = 1e-6 if dtype == torch.float32 else 1e-13
+        for got, want, scale, what in ((gx, rx, big_g * 9 * factor * factor, "x"),
+                                       (gm, rm, big_x * big_g * max(c, 1) * 9, "mask")):
+            torch.testing.assert_close(got, want, rtol=tolerance(dtype)["rtol"], atol=rel * scale,
+                                       msg=lambda m: f"gradient of {what}: {m}")
+        if data.draw(st.booleans(), label="double backward"):  # first order only, like every kernel's gradient
+            a, m = _leaves([x, mask])
+            ga, gmm = torch.autograd.grad(ops.convex_upsample(a, m, factor, padding), (a, m), upstream, create_graph=True)
+            with pytest.raises(RuntimeError, match="not differentiable: double backward"):
+                torch.autograd.grad(ga.square().sum() + (gmm * m).sum(), (a, m))
+
+    # a mask of the wrong shape: a ValueError from the registered op, never a read past the buffer
+    dim = data.draw(st.integers(0, 3), label="wrong dim")
+    with pytest.raises(ValueError, match="mask must have shape"):
+        _ops.convex_upsample(x, _shrink(mask, dim), factor, replicate)
+
+
+# ------------------------------------------------------------------------------------------------
 # gradcheck on tiny float64 shapes, coordinates away from the bilinear kinks
 # ------------------------------------------------------------------------------------------------
 
@@ -545,6 +651,9 @@ GRADCHECK: Dict[str, Callable] = {
                             [torch.randn(1, 2, 2, 2, generator=g, dtype=torch.float64),
                              torch.randn(1, 2, 4, 4, generator=g, dtype=torch.float64),
                              _smooth_coords(g, 1, 2, 2, 4, 4)]),
+    "convex_upsample": lambda g: (lambda a, m: ops.convex_upsample(a, m, 2, "replicate"),
+                                  [torch.randn(1, 2, 2, 3, generator=g, dtype=torch.float64),
+                                   3 * torch.randn(1, 36, 2, 3, generator=g, dtype=torch.float64)]),
 }
 
 

@@ -24,20 +24,23 @@ CHECKED_BY = {
     "S2": ["tests.ops.test_semantics::test_s2_dtypes_and_layouts_give_contiguous_outputs",
            "tests.ops.test_fuzz::test_fuzz_correlation", "tests.ops.test_fuzz::test_fuzz_geometry",
            "tests.ops.test_bilinear_sample::TestBilinearSampleErrors",
-           "tests.ops.test_project_scene_flow::TestProjectSceneFlowErrors"],
+           "tests.ops.test_project_scene_flow::TestProjectSceneFlowErrors",
+           "tests.ops.test_convex_upsample::TestConvexUpsampleErrors"],
     "S3": ["tests.ops.test_semantics::test_s3_gradients_reach_exactly_the_documented_inputs"],
     "S4": ["tests.ops.test_regressions::test_k_that_requires_grad_is_a_clear_error_on_both_paths",
            "tests.ops.test_regressions::test_registered_projection_op_refuses_a_k_gradient_in_backward"],
     "S5": ["tests.ops.test_regressions::test_disp_gradient_is_exactly_zero_where_the_depth_clamp_is_active",
            "tests.ops.test_semantics::test_s5_gradients_are_zero_where_the_z_clamp_is_active"],
     "S6": ["tests.ops.test_regressions::test_double_backward_of_correlation_ops_is_a_clear_error",
-           "tests.ops.test_semantics::test_s6_warping_double_backward_raises"],
+           "tests.ops.test_semantics::test_s6_warping_double_backward_raises",
+           "tests.ops.test_convex_upsample::TestConvexUpsampleGradients"],
     "S7": ["tests.ops.test_semantics::test_s7_non_finite_and_far_coordinates_give_zeros_and_zero_gradients",
            "tests.ops.test_fuzz::test_fuzz_bilinear_sample"],
     "S8": ["tests.ops.test_regressions::test_reference_drops_taps_outside_the_map_instead_of_multiplying_them_by_zero",
            "tests.ops.test_semantics::test_s8_non_finite_value_inside_propagates_on_both_paths"],
     "S9": ["tests.ops.test_regressions::test_outputs_and_gradients_have_the_same_bits_on_1_2_and_3_threads",
-           "tests.ops.test_fuzz::test_fuzz_forward_splat"],
+           "tests.ops.test_fuzz::test_fuzz_forward_splat",
+           "tests.ops.test_convex_upsample::TestConvexUpsampleISA"],
     "S10": ["tests.ops.test_fuzz::test_fuzz_correlation", "tests.ops.test_fuzz::test_fuzz_geometry",
             "tests.ops.test_regressions::test_corr_block_reference_path_differentiates_the_features"],
     "S11": ["tests.ops.test_fuzz::test_fuzz_covers_every_registered_op",
@@ -97,6 +100,7 @@ def _all_ops(dtype, layout):
     disp = lay(0.05 + 0.1 * torch.rand(1, 1, 4, 6, generator=g, dtype=dtype))
     sf = lay(0.2 * torch.randn(1, 3, 4, 6, generator=g, dtype=dtype))
     K = torch.tensor([[[5.0, 0, 2.5], [0, 5.0, 1.5], [0, 0, 1]]], dtype=dtype)
+    mask = lay(torch.randn(1, 9 * 2 * 2, 4, 6, generator=g, dtype=dtype))  # convex upsampling logits, factor 2
     pyramid = ops.corr_pyramid(f1, f2, 2)
     return {
         "corr_pyramid": pyramid,
@@ -108,6 +112,7 @@ def _all_ops(dtype, layout):
         "forward_splat": [ops.forward_splat(coords - pixel_grid(1, 4, 6, dtype), f1)],
         "project_scene_flow": list(ops.project_scene_flow(disp, sf, K)),
         "warp_by_scene_flow": list(ops.warp_by_scene_flow(f1, disp, sf, K)),
+        "convex_upsample": [ops.convex_upsample(f1, mask, 2, padding) for padding in ("zeros", "replicate")],
     }
 
 
@@ -145,6 +150,9 @@ def _grad_cases():
         "forward_splat": (lambda fl, v: ops.forward_splat(fl, v), [0.3 * f(1, 2, 3, 4), f(1, 2, 3, 4)]),
         "project_scene_flow": (lambda d, s: ops.project_scene_flow(d, s, K), [disp, sf]),
         "warp_by_scene_flow": (lambda i, d, s: ops.warp_by_scene_flow(i, d, s, K), [f(1, 2, 3, 4), disp, sf]),
+        "convex_upsample": (lambda x, m: ops.convex_upsample(x, m, 2), [f(1, 2, 3, 4), f(1, 9 * 2 * 2, 3, 4)]),
+        "convex_upsample(replicate)": (lambda x, m: ops.convex_upsample(x, m, 2, "replicate"),
+                                       [f(1, 2, 3, 4), f(1, 9 * 2 * 2, 3, 4)]),
     }
 
 

@@ -1,0 +1,109 @@
+// One ISA copy of the float32 convex_upsample forward (convex_upsample_isa.h). CMake compiles
+// this file once per capability with RAFT_MSF_ISA_NS set to its namespace and that ISA's flags.
+//
+// Per low-resolution pixel and sub-pixel s (lanes):
+//   m = max_k L[k][s],  e_k = exp(L[k][s] - m),  out[c][s] = (sum_k e_k v[c][k]) / (sum_k e_k)
+// with L the pixel's logits (k * f^2 + s) and v[c][k] its 3x3 neighbour values (zero or
+// replicated outside the map). This is softmax-then-mix with one division per sub-pixel
+// instead of nine.
+#include <cstdint>
+#include <cstring>
+
+#include "ops/cpu/isa/convex_upsample_isa.h"
+#include "ops/cpu/isa/tile_transpose.h"
+#include "ops/cpu/isa/vec.h"
+
+#ifndef RAFT_MSF_ISA_NS
+#error "RAFT_MSF_ISA_NS must name the ISA namespace (set by CMakeLists.txt)"
+#endif
+
+namespace raft_msf {
+namespace isa {
+namespace RAFT_MSF_ISA_NS {
+namespace {
+
+constexpr int kLanes = Vec::kLanes;
+constexpr int kNeighbours = 9;
+
+// vals[c * 9 + k]: channel c of neighbour k = (ky, kx) of pixel (y, x) in image xb.
+void gather_neighbours(const float* xb, int64_t channels, int64_t h, int64_t w, int64_t y, int64_t x,
+                       bool replicate, float* vals) {
+  const int64_t hw = h * w;
+  for (int k = 0; k < kNeighbours; ++k) {
+    int64_t yy = y + k / 3 - 1, xx = x + k % 3 - 1;
+    const bool inside = yy >= 0 && yy < h && xx >= 0 && xx < w;
+    if (!inside && !replicate) {
+      for (int64_t c = 0; c < channels; ++c) vals[c * kNeighbours + k] = 0.f;
+      continue;
+    }
+    yy = yy < 0 ? 0 : (yy >= h ? h - 1 : yy);
+    xx = xx < 0 ? 0 : (xx >= w ? w - 1 : xx);
+    const float* src = xb + yy * w + xx;
+    for (int64_t c = 0; c < channels; ++c) vals[c * kNeighbours + k] = src[c * hw];
+  }
+}
+
+// up[c * ff + s] for the ff = f^2 sub-pixels of one pixel from its logits and neighbour values.
+void mix_pixel(const float* logits, const float* vals, int64_t channels, int64_t ff, float* up) {
+  for (int64_t s0 = 0; s0 < ff; s0 += kLanes) {
+    const int n = static_cast<int>(ff - s0 < kLanes ? ff - s0 : kLanes);
+    Vec e[kNeighbours];
+    e[0] = Vec::load(logits + s0, n);
+    Vec m = e[0];
+    for (int k = 1; k < kNeighbours; ++k) {
+      e[k] = Vec::load(logits + k * ff + s0, n);
+      m = vmax(m, e[k]);
+    }
+    Vec sum = Vec::zero();
+    for (int k = 0; k < kNeighbours; ++k) {
+      e[k] = vexp(e[k] - m);
+      sum = sum + e[k];
+    }
+    const Vec inv = Vec::set1(1.f) / sum;
+    for (int64_t c = 0; c < channels; ++c) {
+      const float* v = vals + c * kNeighbours;
+      Vec acc = e[0] * Vec::set1(v[0]);
+      for (int k = 1; k < kNeighbours; ++k) acc = fmadd(e[k], Vec::set1(v[k]), acc);
+      (acc * inv).store(up + c * ff + s0, n);
+    }
+  }
+}
+
+}  // namespace
+
+void convex_upsample_forward(const UpsampleProblem& p, int64_t row_begin, int64_t row_end, float* scratch) {
+  const int64_t C = p.channels, h = p.h, w = p.w, f = p.factor, ff = f * f, nlogits = kNeighbours * ff;
+  const int64_t W = f * w, plane = f * h * W, hw = h * w, QS = convex_upsample_logit_stride(p);
+  float* vals = scratch;                          // (C, 9)
+  float* up = vals + C * kNeighbours;             // (C, ff)
+  float* logit_rows = up + C * ff;                // (kUpsampleChunk, QS): contiguous mask only
+  for (int64_t row = row_begin; row < row_end; ++row) {
+    const int64_t b = row / h, y = row - b * h;
+    const float* xb = p.x + b * C * hw;
+    float* ob = p.out + b * C * plane + f * y * W;
+    for (int64_t x0 = 0; x0 < w; x0 += kUpsampleChunk) {
+      const int64_t nx = min64(kUpsampleChunk, w - x0);
+      const float* logits;
+      int64_t logit_step;
+      if (p.mask_channels_last) {
+        logits = p.mask + (row * w + x0) * nlogits;
+        logit_step = nlogits;
+      } else {  // (9 f^2, nx) slab of the row, channel stride hw -> nx pixel rows of QS floats
+        channels_to_buffer(p.mask + b * nlogits * hw + y * w + x0, hw, p.chan, nlogits, nx, logit_rows, QS);
+        logits = logit_rows;
+        logit_step = QS;
+      }
+      for (int64_t x = x0; x < x0 + nx; ++x, logits += logit_step) {
+        gather_neighbours(xb, C, h, w, y, x, p.replicate, vals);
+        mix_pixel(logits, vals, C, ff, up);
+        for (int64_t c = 0; c < C; ++c)
+          for (int64_t i = 0; i < f; ++i)
+            std::memcpy(ob + c * plane + i * W + f * x, up + c * ff + i * f, sizeof(float) * static_cast<size_t>(f));
+      }
+    }
+  }
+}
+
+}  // namespace RAFT_MSF_ISA_NS
+}  // namespace isa
+}  // namespace raft_msf
