@@ -1,4 +1,4 @@
-"""Shared fixtures: dtypes, devices (CPU; CUDA only when present), seeded RNG, repo root on sys.path."""
+"""Shared fixtures: dtypes, devices (CPU; CUDA only when present), seeded RNG, thread count, forced ISA copy, repo root on sys.path."""
 
 from __future__ import annotations
 
@@ -13,6 +13,8 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))  # makes `tests._testing` importable
 
 import raft_msf  # noqa: E402,F401  (loads the compiled ops once for every test)
+from raft_msf.ops import cpu_capability_scope, supported_cpu_capabilities  # noqa: E402
+from raft_msf.ops._isa import CAPABILITIES  # noqa: E402
 
 DTYPES = [torch.float32, torch.float64]
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
@@ -40,3 +42,13 @@ def num_threads():
     before = torch.get_num_threads()
     yield before
     torch.set_num_threads(before)
+
+
+@pytest.fixture(params=CAPABILITIES)
+def isa(request):
+    """Each ISA copy of the vectorised kernels in turn (raft_msf.ops.cpu_capability_scope); the
+    ones this CPU or build cannot run are skipped, so an AVX-512 host runs all three."""
+    if request.param not in supported_cpu_capabilities():
+        pytest.skip(f"this CPU or build does not support {request.param}")
+    with cpu_capability_scope(request.param):
+        yield request.param

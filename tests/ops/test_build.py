@@ -68,7 +68,8 @@ def test_benchmark_quick_runs(tmp_path):
 @pytest.mark.slow
 def test_model_ops_benchmark_quick_runs(tmp_path):
     out = _run_benchmark("model_ops.py", "--quick", "--out", tmp_path / "m.json")
-    assert "channel_norm" in out and "convex_upsample" in out and "at most" in out
+    assert "channel_norm" in out and "fused kernel, channels-last mask" in out and "pure torch (training)" in out
+    assert "at most" in out
     assert "InstanceNorm2d, channels-last" in out and "encoders (fnet x2 + cnet)" in out
     assert (tmp_path / "m.json").is_file()
 

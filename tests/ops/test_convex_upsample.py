@@ -3,7 +3,7 @@
 Kornia-style layout: smoke, shapes and cardinality, exceptions, gradcheck, opcheck, values against
 the reference (``raft_msf.ops.reference.convex_upsample``) and against an independent float64
 formula written here. Every ISA copy of the float32 kernel this host supports is forced in turn
-(the ``isa`` fixture, as in test_corr_lookup_isa.py).
+(the ``isa`` fixture of tests/conftest.py).
 
 Tolerance: an output is a convex combination of 9 values of x, so a correct kernel differs from
 the reference by a few ulp of max|x| (measured: <= 2 ulp for the reference against float64, and
@@ -21,8 +21,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from raft_msf.ops import convex_upsample, cpu_capability_scope, reference, reference_mode, supported_cpu_capabilities
-from raft_msf.ops._isa import CAPABILITIES
+from raft_msf.ops import convex_upsample, reference, reference_mode
 
 from tests._testing import gradcheck64
 
@@ -41,12 +40,6 @@ _ids = lambda s: "B{}C{}_{}x{}".format(*s)  # noqa: E731
 _fids = lambda s: "B{}C{}_{}x{}_f{}".format(*s)  # noqa: E731
 
 
-@pytest.fixture(params=CAPABILITIES)
-def isa(request):
-    if request.param not in supported_cpu_capabilities():
-        pytest.skip(f"this CPU or build does not support {request.param}")
-    with cpu_capability_scope(request.param):
-        yield request.param
 
 
 # ------------------------------------------------------------------------------------------------

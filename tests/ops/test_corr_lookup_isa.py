@@ -28,12 +28,6 @@ from tests._testing import assert_close, pixel_grid
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 
-@pytest.fixture(params=CAPABILITIES)
-def isa(request):
-    if request.param not in supported_cpu_capabilities():
-        pytest.skip(f"this CPU or build does not support {request.param}")
-    with cpu_capability_scope(request.param):
-        yield request.param
 
 
 def _case(b, c, h1, w1, h2, w2, levels, spread, seed=0):
