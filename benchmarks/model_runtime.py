@@ -27,7 +27,8 @@ Method:
     the kernel path under ``torch.compile(model, fullgraph=True)`` (inductor,
     default options; opt-in, as its first call compiles for a minute or more: ``compile_s``
     is that call's time, and the peak RSS includes compilation; record_function labels vanish
-    in the compiled graph, so no split).
+    in the compiled graph, so no split). ``--interleave`` takes it too: its first call there is
+    the warm-up and the compilation (``compile_and_first_call_s``).
     ``registered_ops`` lists the torch.ops.raft_msf operators found.
   * Before timing, the kernel and bf16 cases run one release-formulation call in the same
     process and record the final full-resolution flow's mean end-point difference to it
@@ -202,18 +203,25 @@ def _interleaved_case(args: Dict, queue) -> None:
     model = RAFTMSF.from_config(cfg).eval()
     models = {"bf16": RAFTMSF.from_config(RAFTMSFConfig.from_dict({**cfg.to_dict(), "mixed_precision": True})).eval()}
     models["bf16"].load_state_dict(model.state_dict())
+    if "compiled" in args["paths"]:
+        models["compiled"] = torch.compile(model, fullgraph=True)
     h, w = args["size"]
     img1, img2, K = _inputs(h, w)
     modes = {"release": release_formulation, "reference": lambda: raft_msf.ops.reference_mode(True)}
 
     def call(path):
-        with modes.get(path, contextlib.nullcontext)(), torch.inference_mode():
+        grad_mode = torch.no_grad() if path == "compiled" else torch.inference_mode()  # as the per-process mode
+        with modes.get(path, contextlib.nullcontext)(), grad_mode:
             return models.get(path, model)(img1, img2, K, iters=args["iters"], final_only=path == "final")
 
     want = call("release").flow[-1]
     checks = {}
+    compile_s = None
     for path in args["paths"]:
-        got = call(path).flow[-1]  # also the warm-up
+        t0 = time.perf_counter()
+        got = call(path).flow[-1]  # also the warm-up (and, for "compiled", the compilation)
+        if path == "compiled":
+            compile_s = round(time.perf_counter() - t0, 1)
         epe, magnitude = float((got - want).norm(dim=1).mean()), float(want.norm(dim=1).mean())
         checks[path] = {"flow_epe_vs_release_px": round(epe, 5), "flow_mean_magnitude_px": round(magnitude, 3)}
         if path not in ("bf16", "release") and not epe <= KERNEL_CHECK_RTOL * magnitude:
@@ -235,7 +243,7 @@ def _interleaved_case(args: Dict, queue) -> None:
         "ratio_per_round": ratios,
         "speedup_vs_release": {p: round(statistics.median(v), 3) for p, v in ratios.items()},
         "threads": torch.get_num_threads(), "clock": "process_cpu" if args["cpu_time"] else "wall",
-        "check_vs_release": checks,
+        "check_vs_release": checks, "compile_and_first_call_s": compile_s,
     })
 
 
@@ -315,8 +323,8 @@ def main(argv: List[str] = None) -> int:
         parser.error(f"--rounds must be >= 1, got {args.rounds}")
     if args.interleave < 0:
         parser.error(f"--interleave must be >= 0, got {args.interleave}")
-    if args.interleave and ("release" not in args.paths or "compiled" in args.paths):
-        parser.error("--interleave needs the release path and does not take compiled")
+    if args.interleave and "release" not in args.paths:
+        parser.error("--interleave needs the release path")
     sizes = [tuple(int(v) for v in s.lower().split("x")) for s in args.sizes]
     if args.interleave:
         return _main_interleaved(args, sizes)
@@ -368,7 +376,9 @@ def _main_interleaved(args, sizes) -> int:
             print(f"{size[0]}x{size[1]} {path} vs release formulation: median {speedup:.2f}x over "
                   f"{args.interleave} interleaved rounds {r['ratio_per_round'][path]}  "
                   f"(median {r['median_s'][path]:.3f} s vs {r['median_s']['release']:.3f} s, {r['threads']} threads; "
-                  f"check {r['check_vs_release'][path]})", flush=True)
+                  f"check {r['check_vs_release'][path]})"
+                  + (f"; compilation and first call {r['compile_and_first_call_s']} s" if path == "compiled" else ""),
+                  flush=True)
     report = {"benchmark": "model_runtime", "mode": "interleaved", "config": args.config, "quick": args.quick,
               "metadata": _metadata(), "results": results, "ratios": ratios}
     _write_report(args.out, report)
