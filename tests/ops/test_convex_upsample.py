@@ -281,6 +281,16 @@ class TestConvexUpsampleValues:
             assert torch.equal(forced, reference.convex_upsample(x, mask, 3, padding))
             assert_convex_close(convex_upsample(x, mask, 3, padding), forced, x)
 
+    @pytest.mark.parametrize("factor", [21, 22])
+    @pytest.mark.parametrize("channels_last", [False, True])
+    def test_large_factor_either_side_of_the_transposed_mask_limit(self, factor, channels_last):
+        # a contiguous mask's rows are transposed in cache up to 4096 logits per pixel (factor 21),
+        # beyond that it is copied channels-last: both give the reference's values
+        x, mask = case(1, 2, 2, 3, factor, seed=40)
+        if channels_last:
+            mask = mask.contiguous(memory_format=torch.channels_last)
+        assert_convex_close(convex_upsample(x, mask, factor, "replicate"), reference.convex_upsample(x, mask, factor, "replicate"), x)
+
     @pytest.mark.parametrize("dtype", DTYPES)
     @pytest.mark.parametrize("kind", ["channels_last", "transposed", "permuted", "sliced"])
     def test_mask_layouts(self, kind, dtype):

@@ -40,6 +40,8 @@ int64_t convex_upsample_scratch_floats(const UpsampleProblem& p) {
 namespace {
 
 constexpr int64_t kNeighbours = 9;
+// Most logits per pixel that the float32 kernel transposes from a contiguous mask (4096 floats).
+constexpr int64_t kMaxTransposedLogits = 4096;
 
 // Rows per task: about ATen's grain (32k outputs) of work, at least one row.
 int64_t row_grain(int64_t channels, int64_t w, int64_t factor) {
@@ -122,10 +124,14 @@ at::Tensor convex_upsample_cpu(const at::Tensor& x_in, const at::Tensor& mask_in
   if (out.numel() == 0) return out;
   const at::Tensor x = x_in.contiguous();
   // A channels-last mask ((B, h, w, 9 f^2) in memory: a pixel's logits contiguous) is read as is;
-  // any other layout as a contiguous one, whose rows the float32 kernel transposes in cache.
-  const bool channels_last = mask_in.is_contiguous(at::MemoryFormat::ChannelsLast);
+  // any other layout as a contiguous one, whose rows the float32 kernel transposes in cache, up
+  // to kMaxTransposedLogits logits per pixel (factor 21; the per-thread buffer then stays within
+  // 1 MiB); beyond that the mask is copied channels-last first.
+  const bool transposed = !mask_in.is_contiguous(at::MemoryFormat::ChannelsLast) &&
+                          kNeighbours * factor * factor <= kMaxTransposedLogits;
   if (x.scalar_type() == at::kFloat) {
-    const at::Tensor mask = channels_last ? mask_in : mask_in.contiguous();
+    const at::Tensor mask = transposed ? mask_in.contiguous() : mask_in.contiguous(at::MemoryFormat::ChannelsLast);
+    const bool channels_last = !transposed;
     std::vector<int32_t> chan;
     if (!channels_last)
       for (int64_t k = 0; k < kNeighbours * factor * factor; ++k) chan.push_back(static_cast<int32_t>(k));
