@@ -237,6 +237,17 @@ class TestConvexUpsampleErrors:
         with pytest.raises(ValueError, match=message):
             torch.ops.raft_msf.convex_upsample(x, mask, factor, padding == "replicate")
 
+    @pytest.mark.parametrize("dtype", DTYPES)
+    def test_bad_gradient_of_the_registered_backward_op(self, dtype):
+        x, mask = _args(dtype=dtype)
+        with pytest.raises(ValueError, match=r"grad must have shape \(2, 3, 8, 10\)"):
+            torch.ops.raft_msf._convex_upsample_backward(torch.zeros(2, 3, 8, 9, dtype=dtype), x, mask, 2, False)
+        other = torch.float32 if dtype == torch.float64 else torch.float64
+        with pytest.raises(ValueError, match="grad and x must have the same dtype"):
+            torch.ops.raft_msf._convex_upsample_backward(torch.zeros(2, 3, 8, 10, dtype=other), x, mask, 2, False)
+        with pytest.raises(ValueError, match="mask must have shape"):
+            torch.ops.raft_msf._convex_upsample_backward(torch.zeros(2, 3, 8, 10, dtype=dtype), x, mask[:, :9], 2, False)
+
     @pytest.mark.parametrize("name", ["x 3-D", "x 5-D", "factor 0", "factor -1", "mask 3-D"])
     def test_other_bad_arguments_of_the_registered_op_are_errors(self, name):
         x, mask, factor, _ = BAD_CASES[name][0]()
