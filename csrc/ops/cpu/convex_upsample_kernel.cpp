@@ -64,6 +64,14 @@ void check_args(const at::Tensor& x, const at::Tensor& mask, int64_t factor) {
   RAFT_MSF_CHECK_CPU(mask, "mask");
 }
 
+// The pixel of x that neighbour offset d (-1, 0, +1) of pixel t reads along a dimension of size n:
+// the clamped index with replicate padding, else the index, or -1 outside the map.
+inline int64_t neighbour_index(int64_t t, int64_t d, int64_t n, bool replicate) {
+  const int64_t u = t + d;
+  if (replicate) return std::min(std::max<int64_t>(u, 0), n - 1);
+  return (u >= 0 && u < n) ? u : -1;
+}
+
 void forward_f32(const isa::UpsampleProblem& p) {
   const int64_t scratch = isa::convex_upsample_scratch_floats(p);
   at::parallel_for(0, p.batch * p.h, row_grain(p.channels, p.w, p.factor), [&](int64_t begin, int64_t end) {
@@ -92,12 +100,9 @@ void forward_f64(const double* xp, const double* mp, int64_t B, int64_t C, int64
       for (int64_t x = 0; x < w; ++x) {
         const double* logits = mp + (row * w + x) * kNeighbours * ff;
         for (int64_t k = 0; k < kNeighbours; ++k) {
-          int64_t yy = y + k / 3 - 1, xx = x + k % 3 - 1;
-          const bool inside = yy >= 0 && yy < h && xx >= 0 && xx < w;
-          yy = std::min(std::max<int64_t>(yy, 0), h - 1);
-          xx = std::min(std::max<int64_t>(xx, 0), w - 1);
+          const int64_t yy = neighbour_index(y, k / 3 - 1, h, replicate), xn = neighbour_index(x, k % 3 - 1, w, replicate);
           for (int64_t c = 0; c < C; ++c)
-            vals[c * kNeighbours + k] = (inside || replicate) ? xb[c * hw + yy * w + xx] : 0.0;
+            vals[c * kNeighbours + k] = (yy < 0 || xn < 0) ? 0.0 : xb[c * hw + yy * w + xn];
         }
         for (int64_t s = 0; s < ff; ++s) {
           double m = logits[s];
@@ -156,14 +161,6 @@ at::Tensor convex_upsample_cpu(const at::Tensor& x_in, const at::Tensor& mask_in
   return out;
 }
 
-
-// The pixel of x that neighbour offset d (-1, 0, +1) of pixel t reads along a dimension of size n:
-// the clamped index with replicate padding, else the index, or -1 outside the map.
-inline int64_t neighbour_index(int64_t t, int64_t d, int64_t n, bool replicate) {
-  const int64_t u = t + d;
-  if (replicate) return std::min(std::max<int64_t>(u, 0), n - 1);
-  return (u >= 0 && u < n) ? u : -1;
-}
 
 template <typename scalar_t>
 void backward_impl(const at::Tensor& grad, const at::Tensor& x, const at::Tensor& mask_cl, int64_t factor,
@@ -244,9 +241,11 @@ std::tuple<at::Tensor, at::Tensor> convex_upsample_backward_cpu(const at::Tensor
                     "grad must have shape (", B, ", ", C, ", ", factor * h, ", ", factor * w, "), got ", shape_str(grad_in));
   TORCH_CHECK_VALUE(grad_in.scalar_type() == x_in.scalar_type(), "grad and x must have the same dtype, got ",
                     grad_in.scalar_type(), " and ", x_in.scalar_type());
-  at::Tensor grad_x = at::zeros(x_in.sizes(), x_in.options());
-  at::Tensor grad_mask = at::zeros(mask_in.sizes(), mask_in.options());
-  if (grad_in.numel() == 0) return {grad_x, grad_mask};
+  if (grad_in.numel() == 0)  // no output: nothing depends on x or the mask
+    return {at::zeros(x_in.sizes(), x_in.options()), at::zeros(mask_in.sizes(), mask_in.options())};
+  // both written in full below
+  at::Tensor grad_x = at::empty(x_in.sizes(), x_in.options());
+  at::Tensor grad_mask = at::empty(mask_in.sizes(), mask_in.options());
   const at::Tensor grad = grad_in.contiguous(), x = x_in.contiguous();
   const at::Tensor mask = mask_in.contiguous(at::MemoryFormat::ChannelsLast);
   AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "convex_upsample_backward_cpu", [&] {
