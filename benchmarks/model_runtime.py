@@ -201,8 +201,10 @@ def _interleaved_case(args: Dict, queue) -> None:
     torch.manual_seed(0)
     cfg = load_config(args["config"])
     model = RAFTMSF.from_config(cfg).eval()
-    models = {"bf16": RAFTMSF.from_config(RAFTMSFConfig.from_dict({**cfg.to_dict(), "mixed_precision": True})).eval()}
-    models["bf16"].load_state_dict(model.state_dict())
+    models = {}
+    if "bf16" in args["paths"]:  # the same weights, mixed_precision on
+        models["bf16"] = RAFTMSF.from_config(RAFTMSFConfig.from_dict({**cfg.to_dict(), "mixed_precision": True})).eval()
+        models["bf16"].load_state_dict(model.state_dict())
     if "compiled" in args["paths"]:
         models["compiled"] = torch.compile(model, fullgraph=True)
     h, w = args["size"]
