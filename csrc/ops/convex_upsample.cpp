@@ -23,9 +23,10 @@
 //     dL/dw_k[s] = sum_c g_c[s] v_ck,   dL/dmask_k[s] = w_k (dL/dw_k - sum_j w_j dL/dw_j)[s],
 //     dL/dv_ck = sum_s g_c[s] w_k[s], which goes to the neighbour's pixel of x (its border
 //     pixel, for a replicated neighbour outside the map). The x gradient is gathered per pixel
-//     of x in a fixed order, so both gradients have the same bits on any thread count. Scalar
-//     loops in the input dtype's opmath type; first order only (registered in
-//     raft_msf/ops/upsampling.py).
+//     of x in a fixed order, so both gradients have the same bits on any thread count. float32
+//     runs the per-pixel pass (softmax, dL/dmask, dL/dv) vectorised over the sub-pixels in the
+//     copy of the active ISA and gathers dL/dx with a scalar loop; float64 runs scalar loops.
+//     First order only (registered in raft_msf/ops/upsampling.py).
 #include <torch/library.h>
 
 TORCH_LIBRARY_FRAGMENT(raft_msf, m) {

@@ -83,7 +83,7 @@ def assert_convex_close(actual, expected, x, msg=""):
 
 def assert_grad_close(actual, expected, msg=""):
     tol = dict(GRAD_TOL[actual.dtype])
-    tol["atol"] *= max(expected.abs().max().item(), 1.0) if expected.numel() else 1.0
+    tol["atol"] *= max(_scale(expected), 1.0)  # of the finite values (NaNs must match in place)
     torch.testing.assert_close(actual, expected, equal_nan=True, msg=msg or None, **tol)
 
 
@@ -545,13 +545,51 @@ class TestConvexUpsampleISA:
         for padding in PADDINGS:
             assert_convex_close(convex_upsample(x, mask, 3, padding), reference.convex_upsample(x, mask, 3, padding), x)
 
-    def test_gradients(self, isa):
-        x, mask = case(2, 3, 5, 9, 4, seed=17)
-        mask = mask.contiguous(memory_format=torch.channels_last)
+    @pytest.mark.parametrize("case_", ISA_CASES, ids=_fids)
+    def test_gradients(self, isa, case_):
+        # the float32 backward's per-pixel pass runs in this ISA's copy: vector tails of the
+        # f^2 sub-pixels (f = 1, 2, 3), of C and of the row chunk; both mask layouts it reads
+        *shape, factor = case_
+        x, mask = case(*shape, factor, seed=17 + sum(case_))
+        for padding in PADDINGS:
+            _, want = grads(reference.convex_upsample, x, mask, factor, padding)
+            for kind in ("contiguous", "channels_last", "transposed"):
+                _, got = grads(convex_upsample, x, layout(mask, kind), factor, padding)
+                for a, e, name in zip(got, want, ("x", "mask")):
+                    assert a.is_contiguous()
+                    assert_grad_close(a, e, f"{isa} {padding} {kind} grad {name}")
+
+    @pytest.mark.parametrize("factor", [21, 22])
+    def test_gradients_either_side_of_the_transposed_limit(self, isa, factor):
+        # up to 4096 logits per pixel (factor 21) the logit gradients go through the chunk
+        # buffer, beyond that straight to the output
+        x, mask = case(1, 2, 2, 3, factor, seed=41)
+        _, want = grads(reference.convex_upsample, x, mask, factor, "replicate")
+        for kind in ("contiguous", "channels_last"):
+            _, got = grads(convex_upsample, x, layout(mask, kind), factor, "replicate")
+            for a, e, name in zip(got, want, ("x", "mask")):
+                assert_grad_close(a, e, f"{isa} {kind} grad {name}")
+
+    @pytest.mark.parametrize("logit_scale", [80.0, 1e4])
+    def test_large_logit_gradients(self, isa, logit_scale):
+        x, mask = case(2, 5, 6, 11, 8, seed=42, logit_scale=logit_scale)
+        mask[1, :, 2, 3] = logit_scale
+        for padding in PADDINGS:
+            _, got = grads(convex_upsample, x, mask, 8, padding)
+            _, want = grads(reference.convex_upsample, x, mask, 8, padding)
+            for a, e, name in zip(got, want, ("x", "mask")):
+                assert torch.isfinite(a).all()
+                assert_grad_close(a, e, f"{isa} {padding} grad {name}")
+
+    def test_non_finite_gradients(self, isa):
+        x, mask = case(2, 5, 6, 11, 4, seed=43)
+        x[0, 1, 2, 3] = math.nan
+        mask[0, 17, 4, 5], mask[1, 3, 5, 0] = math.nan, -math.inf
         for padding in PADDINGS:
             _, got = grads(convex_upsample, x, mask, 4, padding)
             _, want = grads(reference.convex_upsample, x, mask, 4, padding)
             for a, e, name in zip(got, want, ("x", "mask")):
+                assert torch.equal(a.isnan(), e.isnan()), f"{isa} {padding} grad {name}"
                 assert_grad_close(a, e, f"{isa} {padding} grad {name}")
 
     @pytest.mark.parametrize("shape", [(1, 4, 32, 40, 8), (3, 5, 9, 21, 3)], ids=_fids)
@@ -567,6 +605,20 @@ class TestConvexUpsampleISA:
             one = convex_upsample(x, mask, factor, padding)
             torch.set_num_threads(num_threads)
             assert torch.equal(two, again) and torch.equal(two, one), padding
+
+    @pytest.mark.parametrize("shape", [(1, 4, 32, 40, 8), (3, 5, 9, 21, 3)], ids=_fids)
+    def test_gradients_thread_count_independent(self, isa, num_threads, shape):
+        *size, factor = shape
+        x, mask = case(*size, factor, seed=44)
+        for padding in PADDINGS:
+            runs = []
+            for threads in (2, 1, 3):
+                torch.set_num_threads(threads)
+                runs.append(grads(convex_upsample, x, mask, factor, padding)[1])
+            torch.set_num_threads(num_threads)
+            for run in runs[1:]:
+                for a, e in zip(run, runs[0]):
+                    assert torch.equal(a, e), padding
 
 
 @pytest.mark.parametrize("dtype", DTYPES)

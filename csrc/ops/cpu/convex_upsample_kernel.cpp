@@ -2,10 +2,11 @@
 //
 // Parallel over the B * h low-resolution rows; each pixel writes its own f x f output block
 // per channel (and, in the backward, its own logit gradients; the x gradient is gathered per
-// pixel of x in a second pass), so there are no atomics. float32 runs the vectorised forward of
-// isa/convex_upsample_isa.h in the copy of the active ISA (a channels-last mask as is, any other
-// as a contiguous one); float64 the scalar loop below on a channels-last copy of the mask
-// (std::exp, the same max-subtracted softmax and one division per sub-pixel).
+// pixel of x in a second pass), so there are no atomics. float32 runs the vectorised forward and
+// backward per-pixel pass of isa/convex_upsample_isa.h in the copy of the active ISA (a
+// channels-last mask as is, any other as a contiguous one); float64 the scalar loops below on a
+// channels-last copy of the mask (std::exp, the same max-subtracted softmax and one division per
+// sub-pixel). The x gradient's gather pass is scalar for both.
 #include <ATen/ATen.h>
 #include <ATen/Dispatch.h>
 #include <ATen/OpMathType.h>
@@ -15,6 +16,7 @@
 #include <algorithm>
 #include <cmath>
 #include <tuple>
+#include <type_traits>
 #include <vector>
 
 #include "checks.h"
@@ -35,13 +37,19 @@ int64_t convex_upsample_scratch_floats(const UpsampleProblem& p) {
   const int64_t per_pixel = p.channels * (9 + p.factor * p.factor);
   return per_pixel + (p.mask_channels_last ? 0 : kUpsampleChunk * convex_upsample_logit_stride(p));
 }
+
+int64_t convex_upsample_backward_scratch_floats(const UpsampleProblem& p) {
+  const int64_t ff = p.factor * p.factor, nlogits = 9 * ff, QS = convex_upsample_logit_stride(p);
+  const int64_t grad_rows = nlogits <= kMaxTransposedLogits ? kUpsampleChunk * QS : nlogits;
+  // vals (C, 9), the upstream block (C, ff), the weights (9, ff), the gradient rows, the logit rows
+  return p.channels * (9 + ff) + 9 * ff + grad_rows + (p.mask_channels_last ? 0 : kUpsampleChunk * QS);
+}
 }  // namespace isa
 
 namespace {
 
 constexpr int64_t kNeighbours = 9;
-// Most logits per pixel that the float32 kernel transposes from a contiguous mask (4096 floats).
-constexpr int64_t kMaxTransposedLogits = 4096;
+using isa::kMaxTransposedLogits;
 
 // Rows per task: about ATen's grain (32k outputs) of work, at least one row.
 int64_t row_grain(int64_t channels, int64_t w, int64_t factor) {
@@ -162,19 +170,19 @@ at::Tensor convex_upsample_cpu(const at::Tensor& x_in, const at::Tensor& mask_in
 }
 
 
+// Per-pixel pass of the backward, scalar (float64): dL/dmask in place and dL/dv into gpatch
+// (B, h, w, C, 9), zero on entry. The float32 pass is the ISA copies' convex_upsample_backward_pixels.
 template <typename scalar_t>
-void backward_impl(const at::Tensor& grad, const at::Tensor& x, const at::Tensor& mask_cl, int64_t factor,
-                   bool replicate, at::Tensor& grad_x, at::Tensor& grad_mask) {
+void backward_pixels_scalar(const at::Tensor& grad, const at::Tensor& x, const at::Tensor& mask_cl, int64_t factor,
+                            bool replicate, at::Tensor& grad_mask, scalar_t* gpatch) {
   using acc_t = at::opmath_type<scalar_t>;
+  static_assert(std::is_same<acc_t, scalar_t>::value, "the scalar pass accumulates in the input dtype");
   const int64_t B = x.size(0), C = x.size(1), h = x.size(2), w = x.size(3), f = factor, ff = f * f;
   const int64_t nl = kNeighbours * ff, hw = h * w, W = f * w, plane = f * h * W;
   const scalar_t* gp = grad.const_data_ptr<scalar_t>();
   const scalar_t* xp = x.const_data_ptr<scalar_t>();
   const scalar_t* mp = mask_cl.const_data_ptr<scalar_t>();
-  scalar_t* gxp = grad_x.mutable_data_ptr<scalar_t>();
   scalar_t* gmp = grad_mask.mutable_data_ptr<scalar_t>();
-  // dL/dv per pixel of the grid, channel and neighbour: (B, h, w, C, 9)
-  std::vector<acc_t> gpatch(static_cast<size_t>(B * hw * C * kNeighbours));
   at::parallel_for(0, B * h, row_grain(C, w, f), [&](int64_t begin, int64_t end) {
     std::vector<acc_t> vals(static_cast<size_t>(C * kNeighbours)), wk(kNeighbours), gw(kNeighbours), g(C);
     for (int64_t row = begin; row < end; ++row) {
@@ -186,7 +194,7 @@ void backward_impl(const at::Tensor& grad, const at::Tensor& x, const at::Tensor
             vals[c * kNeighbours + k] = (yy < 0 || xn < 0) ? acc_t(0) : static_cast<acc_t>(xp[(b * C + c) * hw + yy * w + xn]);
         }
         const scalar_t* logits = mp + (row * w + xx) * nl;
-        acc_t* gpt = gpatch.data() + (row * w + xx) * C * kNeighbours;
+        scalar_t* gpt = gpatch + (row * w + xx) * C * kNeighbours;
         for (int64_t sub = 0; sub < ff; ++sub) {
           const int64_t i = sub / f, j = sub - i * f;
           for (int64_t c = 0; c < C; ++c) g[c] = static_cast<acc_t>(gp[(b * C + c) * plane + (f * y + i) * W + f * xx + j]);
@@ -210,13 +218,59 @@ void backward_impl(const at::Tensor& grad, const at::Tensor& x, const at::Tensor
       }
     }
   });
-  // dL/dx: every (pixel, neighbour) that reads x's pixel (yy, xx), gathered in a fixed order
+}
+
+// Per-pixel pass of the float32 backward in the copy of the active ISA.
+void backward_pixels_f32(const at::Tensor& grad, const at::Tensor& x, const at::Tensor& mask_in, int64_t factor,
+                         bool replicate, at::Tensor& grad_mask, float* gpatch) {
+  const int64_t nl = kNeighbours * factor * factor;
+  // the forward's rule: a channels-last mask as is, else transposed per chunk up to kMaxTransposedLogits
+  const bool transposed = !mask_in.is_contiguous(at::MemoryFormat::ChannelsLast) && nl <= kMaxTransposedLogits;
+  const at::Tensor mask = transposed ? mask_in.contiguous() : mask_in.contiguous(at::MemoryFormat::ChannelsLast);
+  std::vector<int32_t> chan(static_cast<size_t>(nl));
+  for (int64_t k = 0; k < nl; ++k) chan[k] = static_cast<int32_t>(k);
+  isa::UpsampleBackwardProblem bp{};
+  isa::UpsampleProblem& p = bp.fwd;
+  p.x = x.const_data_ptr<float>();
+  p.mask = mask.const_data_ptr<float>();
+  p.mask_channels_last = !transposed;
+  p.chan = chan.data();
+  p.batch = x.size(0);
+  p.channels = x.size(1);
+  p.h = x.size(2);
+  p.w = x.size(3);
+  p.factor = factor;
+  p.replicate = replicate;
+  bp.grad = grad.const_data_ptr<float>();
+  bp.grad_mask = grad_mask.mutable_data_ptr<float>();
+  bp.gpatch = gpatch;
+  const int64_t scratch = isa::convex_upsample_backward_scratch_floats(p);
+  at::parallel_for(0, p.batch * p.h, row_grain(p.channels, p.w, factor), [&](int64_t begin, int64_t end) {
+    std::vector<float> buf(static_cast<size_t>(scratch));
+    switch (isa::active_capability()) {
+#if defined(RAFT_MSF_X86_ISA_KERNELS)
+      case isa::Capability::avx512:
+        return isa::avx512::convex_upsample_backward_pixels(bp, begin, end, buf.data());
+      case isa::Capability::avx2:
+        return isa::avx2::convex_upsample_backward_pixels(bp, begin, end, buf.data());
+#endif
+      default:
+        return isa::baseline::convex_upsample_backward_pixels(bp, begin, end, buf.data());
+    }
+  });
+}
+
+// dL/dx from gpatch: every (pixel, neighbour) that reads x's pixel (yy, xx), gathered in a fixed order.
+template <typename scalar_t>
+void gather_x_grad(const scalar_t* gpatch, int64_t B, int64_t C, int64_t h, int64_t w, bool replicate,
+                   scalar_t* gxp) {
+  const int64_t hw = h * w;
   at::parallel_for(0, B * h, row_grain(C, w, 1), [&](int64_t begin, int64_t end) {
     for (int64_t row = begin; row < end; ++row) {
       const int64_t b = row / h, yy = row - b * h;
       for (int64_t xx = 0; xx < w; ++xx)
         for (int64_t c = 0; c < C; ++c) {
-          acc_t acc = 0;
+          scalar_t acc = 0;
           for (int64_t y = std::max<int64_t>(yy - 1, 0); y <= std::min(yy + 1, h - 1); ++y)
             for (int64_t ky = 0; ky < 3; ++ky) {
               if (neighbour_index(y, ky - 1, h, replicate) != yy) continue;
@@ -225,7 +279,7 @@ void backward_impl(const at::Tensor& grad, const at::Tensor& x, const at::Tensor
                   if (neighbour_index(x0, kx - 1, w, replicate) == xx)
                     acc += gpatch[(((b * h + y) * w + x0) * C + c) * kNeighbours + ky * 3 + kx];
             }
-          gxp[(b * C + c) * hw + yy * w + xx] = static_cast<scalar_t>(acc);
+          gxp[(b * C + c) * hw + yy * w + xx] = acc;
         }
     }
   });
@@ -247,9 +301,19 @@ std::tuple<at::Tensor, at::Tensor> convex_upsample_backward_cpu(const at::Tensor
   at::Tensor grad_x = at::empty(x_in.sizes(), x_in.options());
   at::Tensor grad_mask = at::empty(mask_in.sizes(), mask_in.options());
   const at::Tensor grad = grad_in.contiguous(), x = x_in.contiguous();
-  const at::Tensor mask = mask_in.contiguous(at::MemoryFormat::ChannelsLast);
+  // dL/dv per pixel of the grid, channel and neighbour: (B, h, w, C, 9); the float32 pass writes
+  // it in full, the scalar one accumulates into it
+  const bool f32 = x.scalar_type() == at::kFloat;
+  at::Tensor gpatch = f32 ? at::empty({B, h, w, C, kNeighbours}, x.options())
+                          : at::zeros({B, h, w, C, kNeighbours}, x.options());
+  if (f32) {
+    backward_pixels_f32(grad, x, mask_in, factor, replicate, grad_mask, gpatch.mutable_data_ptr<float>());
+  } else {
+    backward_pixels_scalar<double>(grad, x, mask_in.contiguous(at::MemoryFormat::ChannelsLast), factor, replicate,
+                                   grad_mask, gpatch.mutable_data_ptr<double>());
+  }
   AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "convex_upsample_backward_cpu", [&] {
-    backward_impl<scalar_t>(grad, x, mask, factor, replicate, grad_x, grad_mask);
+    gather_x_grad<scalar_t>(gpatch.const_data_ptr<scalar_t>(), B, C, h, w, replicate, grad_x.mutable_data_ptr<scalar_t>());
   });
   return {grad_x, grad_mask};
 }

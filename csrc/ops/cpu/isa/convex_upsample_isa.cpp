@@ -1,4 +1,4 @@
-// One ISA copy of the float32 convex_upsample forward (convex_upsample_isa.h). CMake compiles
+// One ISA copy of the float32 convex_upsample forward and backward (convex_upsample_isa.h). CMake compiles
 // this file once per capability with RAFT_MSF_ISA_NS set to its namespace and that ISA's flags.
 //
 // Per low-resolution pixel and sub-pixel s (lanes):
@@ -69,6 +69,59 @@ void mix_pixel(const float* logits, const float* vals, int64_t channels, int64_t
   }
 }
 
+// The pixel's f x f block of each channel of an (f h, f w) plane: block[c * ff + i * f + j].
+void load_block(const float* src, int64_t channels, int64_t f, int64_t plane, int64_t W, float* block) {
+  for (int64_t c = 0; c < channels; ++c)
+    for (int64_t i = 0; i < f; ++i)
+      std::memcpy(block + c * f * f + i * f, src + c * plane + i * W, sizeof(float) * static_cast<size_t>(f));
+}
+
+// One pixel of the backward: grad_logits[k * ff + s] and gpatch[c * 9 + k] (convex_upsample_isa.h)
+// from its logits, neighbour values vals (C, 9) and upstream block g (C, ff); w (9, ff) is scratch.
+void backward_pixel(const float* logits, const float* vals, const float* g, int64_t channels, int64_t ff, float* w,
+                    float* grad_logits, float* gpatch) {
+  for (int64_t s0 = 0; s0 < ff; s0 += kLanes) {
+    const int n = static_cast<int>(ff - s0 < kLanes ? ff - s0 : kLanes);
+    Vec e[kNeighbours];
+    e[0] = Vec::load(logits + s0, n);
+    Vec m = e[0];
+    for (int k = 1; k < kNeighbours; ++k) {
+      e[k] = Vec::load(logits + k * ff + s0, n);
+      m = vmax(m, e[k]);
+    }
+    Vec sum = Vec::zero();
+    for (int k = 0; k < kNeighbours; ++k) {
+      e[k] = vexp(e[k] - m);
+      sum = sum + e[k];
+    }
+    Vec dw[kNeighbours];
+    for (int k = 0; k < kNeighbours; ++k) {
+      e[k] = e[k] / sum;  // the softmax weight w_k
+      dw[k] = Vec::zero();
+    }
+    for (int64_t c = 0; c < channels; ++c) {
+      const Vec gc = Vec::load(g + c * ff + s0, n);
+      const float* v = vals + c * kNeighbours;
+      for (int k = 0; k < kNeighbours; ++k) dw[k] = fmadd(gc, Vec::set1(v[k]), dw[k]);
+    }
+    Vec dot = e[0] * dw[0];
+    for (int k = 1; k < kNeighbours; ++k) dot = fmadd(e[k], dw[k], dot);
+    for (int k = 0; k < kNeighbours; ++k) {
+      (e[k] * (dw[k] - dot)).store(grad_logits + k * ff + s0, n);
+      e[k].store(w + k * ff + s0, n);
+    }
+  }
+  for (int64_t c = 0; c < channels; ++c)
+    for (int k = 0; k < kNeighbours; ++k) {
+      Vec acc = Vec::zero();
+      for (int64_t s0 = 0; s0 < ff; s0 += kLanes) {
+        const int n = static_cast<int>(ff - s0 < kLanes ? ff - s0 : kLanes);
+        acc = fmadd(Vec::load(g + c * ff + s0, n), Vec::load(w + k * ff + s0, n), acc);
+      }
+      gpatch[c * kNeighbours + k] = acc.sum();
+    }
+}
+
 }  // namespace
 
 void convex_upsample_forward(const UpsampleProblem& p, int64_t row_begin, int64_t row_end, float* scratch) {
@@ -100,6 +153,47 @@ void convex_upsample_forward(const UpsampleProblem& p, int64_t row_begin, int64_
           for (int64_t i = 0; i < f; ++i)
             std::memcpy(ob + c * plane + i * W + f * x, up + c * ff + i * f, sizeof(float) * static_cast<size_t>(f));
       }
+    }
+  }
+}
+
+void convex_upsample_backward_pixels(const UpsampleBackwardProblem& bp, int64_t row_begin, int64_t row_end,
+                                     float* scratch) {
+  const UpsampleProblem& p = bp.fwd;
+  const int64_t C = p.channels, h = p.h, w = p.w, f = p.factor, ff = f * f, nlogits = kNeighbours * ff;
+  const int64_t W = f * w, plane = f * h * W, hw = h * w, QS = convex_upsample_logit_stride(p);
+  const bool grad_transposed = nlogits <= kMaxTransposedLogits;
+  float* vals = scratch;                    // (C, 9)
+  float* g = vals + C * kNeighbours;        // (C, ff)
+  float* wk = g + C * ff;                   // (9, ff)
+  float* grad_rows = wk + kNeighbours * ff;  // (kUpsampleChunk, QS), or one pixel's nlogits
+  float* logit_rows = grad_rows + (grad_transposed ? kUpsampleChunk * QS : nlogits);  // contiguous mask only
+  for (int64_t row = row_begin; row < row_end; ++row) {
+    const int64_t b = row / h, y = row - b * h;
+    const float* xb = p.x + b * C * hw;
+    const float* gb = bp.grad + b * C * plane + f * y * W;
+    float* gmb = bp.grad_mask + b * nlogits * hw + y * w;
+    for (int64_t x0 = 0; x0 < w; x0 += kUpsampleChunk) {
+      const int64_t nx = min64(kUpsampleChunk, w - x0);
+      const float* logits;
+      int64_t logit_step;
+      if (p.mask_channels_last) {
+        logits = p.mask + (row * w + x0) * nlogits;
+        logit_step = nlogits;
+      } else {
+        channels_to_buffer(p.mask + b * nlogits * hw + y * w + x0, hw, p.chan, nlogits, nx, logit_rows, QS);
+        logits = logit_rows;
+        logit_step = QS;
+      }
+      for (int64_t x = x0; x < x0 + nx; ++x, logits += logit_step) {
+        gather_neighbours(xb, C, h, w, y, x, p.replicate, vals);
+        load_block(gb + f * x, C, f, plane, W, g);
+        float* grad_logits = grad_transposed ? grad_rows + (x - x0) * QS : grad_rows;
+        backward_pixel(logits, vals, g, C, ff, wk, grad_logits, bp.gpatch + (row * w + x) * C * kNeighbours);
+        if (!grad_transposed)
+          for (int64_t k = 0; k < nlogits; ++k) gmb[k * hw + x] = grad_logits[k];
+      }
+      if (grad_transposed) buffer_to_channels(grad_rows, QS, nlogits, p.chan, nx, gmb + x0, hw);
     }
   }
 }
