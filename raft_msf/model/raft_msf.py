@@ -359,8 +359,8 @@ class RAFTMSF(nn.Module):
                 pad = cfg.upsample_padding
                 # One call for both maps (the mask is shared; channels are upsampled independently).
                 # Eval mode takes the op (the fused CPU kernel); training keeps the pure-torch
-                # formulation, whose backward is the faster one and whose float bits the trained
-                # results were reported with.
+                # formulation, whose float bits the trained results were reported with (the op
+                # made a training step no faster: benchmarks/README.md).
                 upsample = reference_convex_upsample if self.training else convex_upsample
                 up = upsample(torch.cat([self._disp_fraction(disp_logit), sf], dim=1), mask, DOWNSAMPLE, pad)
                 disp_up, sf_up = up.split([1, 3], dim=1)

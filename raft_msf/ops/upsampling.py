@@ -7,10 +7,12 @@ the (f*h, f*w) layout. The CPU kernel does all of it per low-resolution pixel in
 and writes the output once (``csrc/ops/convex_upsample.cpp``).
 
 The gradient is a second kernel (``_convex_upsample_backward``: the softmax recomputed per
-pixel, the x gradient gathered per pixel of x), first order only like every kernel's, and has
-the same bits on any thread count. The model calls the op in eval mode and the reference in
-training, whose backward (:class:`~raft_msf.ops.reference._NeighbourMix`, torch ops) keeps the
-float bits the reported training runs had.
+pixel and, in float32, the logit and neighbour gradients vectorised over the sub-pixels; the x
+gradient gathered per pixel of x), first order only like every kernel's, and has the same bits
+on any thread count. The model calls the op in eval mode and the reference in training, whose
+backward (:class:`~raft_msf.ops.reference._NeighbourMix`, torch ops) keeps the float bits the
+reported training runs had (the op in training measured no faster per step:
+benchmarks/README.md).
 """
 
 from __future__ import annotations
