@@ -227,8 +227,10 @@ void backward_pixels_f32(const at::Tensor& grad, const at::Tensor& x, const at::
   // the forward's rule: a channels-last mask as is, else transposed per chunk up to kMaxTransposedLogits
   const bool transposed = !mask_in.is_contiguous(at::MemoryFormat::ChannelsLast) && nl <= kMaxTransposedLogits;
   const at::Tensor mask = transposed ? mask_in.contiguous() : mask_in.contiguous(at::MemoryFormat::ChannelsLast);
-  std::vector<int32_t> chan(static_cast<size_t>(nl));
-  for (int64_t k = 0; k < nl; ++k) chan[k] = static_cast<int32_t>(k);
+  // the channel table of the chunk transpositions (logits and their gradients), used up to the limit
+  std::vector<int32_t> chan;
+  if (nl <= kMaxTransposedLogits)
+    for (int64_t k = 0; k < nl; ++k) chan.push_back(static_cast<int32_t>(k));
   isa::UpsampleBackwardProblem bp{};
   isa::UpsampleProblem& p = bp.fwd;
   p.x = x.const_data_ptr<float>();
