@@ -270,7 +270,19 @@ void gather_x_grad(const scalar_t* gpatch, int64_t B, int64_t C, int64_t h, int6
   at::parallel_for(0, B * h, row_grain(C, w, 1), [&](int64_t begin, int64_t end) {
     for (int64_t row = begin; row < end; ++row) {
       const int64_t b = row / h, yy = row - b * h;
-      for (int64_t xx = 0; xx < w; ++xx)
+      for (int64_t xx = 0; xx < w; ++xx) {
+        if (yy >= 1 && yy + 1 < h && xx >= 1 && xx + 1 < w) {
+          // inside the border: read exactly by its 8 neighbours and itself, each through the
+          // opposite offset (no clamped reference reaches it); the general loop's order
+          for (int64_t c = 0; c < C; ++c) {
+            scalar_t acc = 0;
+            for (int64_t dy = -1; dy <= 1; ++dy)
+              for (int64_t dx = -1; dx <= 1; ++dx)
+                acc += gpatch[(((b * h + yy + dy) * w + xx + dx) * C + c) * kNeighbours + (1 - dy) * 3 + (1 - dx)];
+            gxp[(b * C + c) * hw + yy * w + xx] = acc;
+          }
+          continue;
+        }
         for (int64_t c = 0; c < C; ++c) {
           scalar_t acc = 0;
           for (int64_t y = std::max<int64_t>(yy - 1, 0); y <= std::min(yy + 1, h - 1); ++y)
@@ -283,6 +295,7 @@ void gather_x_grad(const scalar_t* gpatch, int64_t B, int64_t C, int64_t h, int6
             }
           gxp[(b * C + c) * hw + yy * w + xx] = acc;
         }
+      }
     }
   });
 }
