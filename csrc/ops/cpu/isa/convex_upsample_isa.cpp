@@ -1,5 +1,6 @@
-// One ISA copy of the float32 convex_upsample forward and backward (convex_upsample_isa.h). CMake compiles
-// this file once per capability with RAFT_MSF_ISA_NS set to its namespace and that ISA's flags.
+// One ISA copy of the float32 convex_upsample forward and backward (convex_upsample_isa.h).
+// CMake compiles this file once per capability with RAFT_MSF_ISA_NS set to its namespace and
+// that ISA's flags.
 //
 // Per low-resolution pixel and sub-pixel s (lanes):
 //   m = max_k L[k][s],  e_k = exp(L[k][s] - m),  out[c][s] = (sum_k e_k v[c][k]) / (sum_k e_k)
