@@ -44,22 +44,29 @@ void gather_neighbours(const float* xb, int64_t channels, int64_t h, int64_t w, 
   }
 }
 
+// e[k] = exp(L[k] - max_j L[j]) for the n sub-pixel lanes at logits (neighbour k's run at
+// k * ff); returns sum_k e[k].
+inline Vec neighbour_exps(const float* logits, int64_t ff, int n, Vec* e) {
+  e[0] = Vec::load(logits, n);
+  Vec m = e[0];
+  for (int k = 1; k < kNeighbours; ++k) {
+    e[k] = Vec::load(logits + k * ff, n);
+    m = vmax(m, e[k]);
+  }
+  Vec sum = Vec::zero();
+  for (int k = 0; k < kNeighbours; ++k) {
+    e[k] = vexp(e[k] - m);
+    sum = sum + e[k];
+  }
+  return sum;
+}
+
 // up[c * ff + s] for the ff = f^2 sub-pixels of one pixel from its logits and neighbour values.
 void mix_pixel(const float* logits, const float* vals, int64_t channels, int64_t ff, float* up) {
   for (int64_t s0 = 0; s0 < ff; s0 += kLanes) {
     const int n = static_cast<int>(ff - s0 < kLanes ? ff - s0 : kLanes);
     Vec e[kNeighbours];
-    e[0] = Vec::load(logits + s0, n);
-    Vec m = e[0];
-    for (int k = 1; k < kNeighbours; ++k) {
-      e[k] = Vec::load(logits + k * ff + s0, n);
-      m = vmax(m, e[k]);
-    }
-    Vec sum = Vec::zero();
-    for (int k = 0; k < kNeighbours; ++k) {
-      e[k] = vexp(e[k] - m);
-      sum = sum + e[k];
-    }
+    const Vec sum = neighbour_exps(logits + s0, ff, n, e);
     const Vec inv = Vec::set1(1.f) / sum;
     for (int64_t c = 0; c < channels; ++c) {
       const float* v = vals + c * kNeighbours;
@@ -84,17 +91,7 @@ void backward_pixel(const float* logits, const float* vals, const float* g, int6
   for (int64_t s0 = 0; s0 < ff; s0 += kLanes) {
     const int n = static_cast<int>(ff - s0 < kLanes ? ff - s0 : kLanes);
     Vec e[kNeighbours];
-    e[0] = Vec::load(logits + s0, n);
-    Vec m = e[0];
-    for (int k = 1; k < kNeighbours; ++k) {
-      e[k] = Vec::load(logits + k * ff + s0, n);
-      m = vmax(m, e[k]);
-    }
-    Vec sum = Vec::zero();
-    for (int k = 0; k < kNeighbours; ++k) {
-      e[k] = vexp(e[k] - m);
-      sum = sum + e[k];
-    }
+    const Vec sum = neighbour_exps(logits + s0, ff, n, e);
     Vec dw[kNeighbours];
     for (int k = 0; k < kNeighbours; ++k) {
       e[k] = e[k] / sum;  // the softmax weight w_k
