@@ -120,30 +120,39 @@ void backward_pixel(const float* logits, const float* vals, const float* g, int6
     }
 }
 
+// The logits of pixels x0 .. x0 + nx - 1 of low-resolution row `row`: the first pixel's run of
+// 9 f^2, and in *step the distance to the next one. A channels-last mask is read as is; a
+// contiguous one's (9 f^2, nx) slab (channel stride h w) is transposed into logit_rows (nx
+// rows of convex_upsample_logit_stride floats).
+const float* chunk_logits(const UpsampleProblem& p, int64_t row, int64_t x0, int64_t nx, float* logit_rows,
+                          int64_t* step) {
+  const int64_t nlogits = kNeighbours * p.factor * p.factor, hw = p.h * p.w;
+  if (p.mask_channels_last) {
+    *step = nlogits;
+    return p.mask + (row * p.w + x0) * nlogits;
+  }
+  const int64_t b = row / p.h, y = row - b * p.h;
+  *step = convex_upsample_logit_stride(p);
+  channels_to_buffer(p.mask + b * nlogits * hw + y * p.w + x0, hw, p.chan, nlogits, nx, logit_rows, *step);
+  return logit_rows;
+}
+
 }  // namespace
 
 void convex_upsample_forward(const UpsampleProblem& p, int64_t row_begin, int64_t row_end, float* scratch) {
   const int64_t C = p.channels, h = p.h, w = p.w, f = p.factor, ff = f * f, nlogits = kNeighbours * ff;
-  const int64_t W = f * w, plane = f * h * W, hw = h * w, QS = convex_upsample_logit_stride(p);
+  const int64_t W = f * w, plane = f * h * W, hw = h * w;
   float* vals = scratch;                          // (C, 9)
   float* up = vals + C * kNeighbours;             // (C, ff)
-  float* logit_rows = up + C * ff;                // (kUpsampleChunk, QS): contiguous mask only
+  float* logit_rows = up + C * ff;                // (kUpsampleChunk, logit stride): contiguous mask only
   for (int64_t row = row_begin; row < row_end; ++row) {
     const int64_t b = row / h, y = row - b * h;
     const float* xb = p.x + b * C * hw;
     float* ob = p.out + b * C * plane + f * y * W;
     for (int64_t x0 = 0; x0 < w; x0 += kUpsampleChunk) {
       const int64_t nx = min64(kUpsampleChunk, w - x0);
-      const float* logits;
       int64_t logit_step;
-      if (p.mask_channels_last) {
-        logits = p.mask + (row * w + x0) * nlogits;
-        logit_step = nlogits;
-      } else {  // (9 f^2, nx) slab of the row, channel stride hw -> nx pixel rows of QS floats
-        channels_to_buffer(p.mask + b * nlogits * hw + y * w + x0, hw, p.chan, nlogits, nx, logit_rows, QS);
-        logits = logit_rows;
-        logit_step = QS;
-      }
+      const float* logits = chunk_logits(p, row, x0, nx, logit_rows, &logit_step);
       for (int64_t x = x0; x < x0 + nx; ++x, logits += logit_step) {
         gather_neighbours(xb, C, h, w, y, x, p.replicate, vals);
         mix_pixel(logits, vals, C, ff, up);
@@ -173,16 +182,8 @@ void convex_upsample_backward_pixels(const UpsampleBackwardProblem& bp, int64_t 
     float* gmb = bp.grad_mask + b * nlogits * hw + y * w;
     for (int64_t x0 = 0; x0 < w; x0 += kUpsampleChunk) {
       const int64_t nx = min64(kUpsampleChunk, w - x0);
-      const float* logits;
       int64_t logit_step;
-      if (p.mask_channels_last) {
-        logits = p.mask + (row * w + x0) * nlogits;
-        logit_step = nlogits;
-      } else {
-        channels_to_buffer(p.mask + b * nlogits * hw + y * w + x0, hw, p.chan, nlogits, nx, logit_rows, QS);
-        logits = logit_rows;
-        logit_step = QS;
-      }
+      const float* logits = chunk_logits(p, row, x0, nx, logit_rows, &logit_step);
       for (int64_t x = x0; x < x0 + nx; ++x, logits += logit_step) {
         gather_neighbours(xb, C, h, w, y, x, p.replicate, vals);
         load_block(gb + f * x, C, f, plane, W, g);
