@@ -140,6 +140,12 @@ def cmd_infer(args: argparse.Namespace) -> int:
     _set_threads(args.threads)
     pairs = _image_pairs(args.inputs)
     model, trained = _load_model(args.weights, args.model_config, args.device)
+    if args.compile:
+        import torch
+
+        # inductor, default options (its freezing option gave wrong flow: benchmarks/README.md);
+        # the first pair of each input size compiles
+        model = torch.compile(model)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     K = None
@@ -342,6 +348,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="infer_out", help="output folder (default: infer_out)")
     p.add_argument("--size", type=int, nargs=2, default=(256, 832), metavar=("H", "W"), help="network input size")
     p.add_argument("--flip-pp", action="store_true", help="flip post-processing (2x the time)")
+    p.add_argument("--compile", action="store_true",
+                   help="torch.compile the model: the first pair compiles (about 1-2 min on 2 CPU cores), "
+                        "later pairs of the same size run faster; for sequence folders")
     p.add_argument("--threads", type=int, help="torch threads (default: torch's)")
     p.add_argument("--device", default="cpu", help="torch device (default: cpu)")
     p.set_defaults(func=cmd_infer)

@@ -152,7 +152,8 @@ def predict(
     """Depth, scene flow and optical flow from image1 to image2.
 
     Args:
-        model: a RAFTMSF; run in eval mode under torch.inference_mode (its mode is restored).
+        model: a RAFTMSF, or ``torch.compile(model)`` of one (faster after its first call per
+            input size); run in eval mode under torch.inference_mode (its mode is restored).
         image1, image2: uint8 H x W x 3 RGB arrays (cv2.imread gives BGR: convert first), or float
             tensors (3, H, W) / (B, 3, H, W) in [0, 1]; both the same size.
         K: 3x3 (or (B, 3, 3)) intrinsics of the ORIGINAL image size.

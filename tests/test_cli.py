@@ -65,6 +65,32 @@ def test_infer_sequence_folder_with_calibration_file(images, weights, tmp_path):
     assert sorted(p.name for p in (out / "disp_0").iterdir()) == ["000000.png", "000001.png"]
 
 
+@pytest.mark.slow
+@pytest.mark.filterwarnings("ignore:`torch.jit.script_method` is deprecated:DeprecationWarning")  # torch's own imports
+def test_infer_compiled_matches_eager(images, weights, tmp_path, monkeypatch):
+    # --compile: inductor (its first call compiles); the same files, values within float tolerance
+    import torch
+
+    compiled_calls = []
+    real_compile = torch.compile
+
+    def spy(model, *args, **kwargs):
+        compiled_calls.append(kwargs)
+        return real_compile(model, *args, **kwargs)
+
+    monkeypatch.setattr(torch, "compile", spy)
+    outs = {}
+    for name, extra in (("eager", []), ("compiled", ["--compile"])):
+        outs[name] = tmp_path / name
+        assert main(["infer", str(images), "--weights", str(weights), "--out", str(outs[name]), *SIZE, *MANUAL_K,
+                     "--threads", "2", *extra]) == 0
+        assert len(compiled_calls) == (name == "compiled")
+    for kind in ("disparity", "depth", "scene_flow"):
+        for frame in ("000000", "000001"):
+            np.testing.assert_allclose(np.load(outs["compiled"] / kind / f"{frame}.npy"),
+                                       np.load(outs["eager"] / kind / f"{frame}.npy"), rtol=1e-4, atol=1e-4)
+
+
 def test_infer_without_weights_warns_loudly(images, tmp_path, capsys):
     config = tmp_path / "tiny.yaml"
     RAFTMSFConfig.from_dict(TINY_MODEL).to_yaml(config)
