@@ -127,6 +127,16 @@ def _image_pairs(inputs: List[str]) -> List[tuple]:
     return list(zip(frames[:-1], frames[1:]))
 
 
+def _compiled_if(model, compile_model: bool):
+    """``torch.compile(model)`` (inductor, default options: its freezing option gave wrong flow,
+    benchmarks/README.md) when asked, else the model. The first call per input size compiles."""
+    if not compile_model:
+        return model
+    import torch
+
+    return torch.compile(model)
+
+
 # ---- sub-commands ------------------------------------------------------------------------------
 def cmd_infer(args: argparse.Namespace) -> int:
     import numpy as np
@@ -140,12 +150,7 @@ def cmd_infer(args: argparse.Namespace) -> int:
     _set_threads(args.threads)
     pairs = _image_pairs(args.inputs)
     model, trained = _load_model(args.weights, args.model_config, args.device)
-    if args.compile:
-        import torch
-
-        # inductor, default options (its freezing option gave wrong flow: benchmarks/README.md);
-        # the first pair of each input size compiles
-        model = torch.compile(model)
+    model = _compiled_if(model, args.compile)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     K = None
@@ -234,12 +239,14 @@ def cmd_eval(args: argparse.Namespace) -> int:
     _set_threads(args.threads)
     common = dict(json_path=args.json, per_image_csv=args.csv, print_table=True)
     if args.predictions is not None:
-        if args.weights is not None:
-            raise CLIError("--predictions scores existing result files: do not combine it with --weights")
+        if args.weights is not None or args.compile:
+            raise CLIError("--predictions scores existing result files: do not combine it with "
+                           + ("--weights" if args.weights is not None else "--compile"))
         evaluate_predictions(args.predictions, args.root, error_map_dir=args.error_maps,
                              error_map_indices=args.error_map_frames, **common)
         return 0
     model, trained = _load_model(args.weights, args.model_config, args.device)
+    model = _compiled_if(model, args.compile)
     kwargs = dict(size=tuple(args.size), iters=args.iters, flip_postprocess=not args.no_flip, device=args.device, **common)
     if args.dataset == "kitti2015":
         evaluate_kitti2015(model, args.root, error_map_dir=args.error_maps, error_map_indices=args.error_map_frames,
@@ -384,6 +391,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--csv", help="write per-image figures to this CSV file")
     p.add_argument("--error-maps", help="folder for KITTI-style error maps")
     p.add_argument("--error-map-frames", type=int, nargs="*", default=(), help="frame indices for --error-maps")
+    p.add_argument("--compile", action="store_true",
+                   help="torch.compile the model: the first image compiles (about 1-2 min on 2 CPU cores), the rest run faster")
     p.add_argument("--threads", type=int, help="torch threads")
     p.add_argument("--device", default="cpu", help="torch device (default: cpu)")
     p.set_defaults(func=cmd_eval)

@@ -138,6 +138,37 @@ def test_make_synthetic_and_score_gt_as_predictions(tmp_path, capsys):
     assert metrics["SF-all"] == 0.0 and metrics["D1-all"] == 0.0
 
 
+def test_eval_compile_runs_the_compiled_model(weights, tmp_path, monkeypatch, capsys):
+    # the evaluator's calls through a torch.compile'd model (dynamo with the eager backend here to
+    # keep it quick; test_infer_compiled_matches_eager checks inductor's numbers): the same figures
+    import torch
+
+    data = tmp_path / "synthetic"
+    assert main(["make-synthetic", "--out", str(data), "--height", "32", "--width", "96", "--num-sequences", "1",
+                 "--frames-per-sequence", "2", "--num-kitti2015-pairs", "2", "--num-cars", "1",
+                 "--num-static-boxes", "1", "--supersample", "1"]) == 0
+    compiled_calls = []
+    real_compile = torch.compile
+
+    def spy(model, *args, **kwargs):
+        compiled_calls.append(kwargs)
+        return real_compile(model, backend="eager")
+
+    monkeypatch.setattr(torch, "compile", spy)
+    scores = {}
+    for name, extra in (("eager", []), ("compiled", ["--compile"])):
+        result = tmp_path / f"{name}.json"
+        assert main(["eval", "--root", str(data / "kitti2015"), "--weights", str(weights), *SIZE, "--json", str(result),
+                     *extra]) == 0
+        assert len(compiled_calls) == (name == "compiled")
+        scores[name] = json.loads(result.read_text())["metrics"]
+    assert scores["compiled"].keys() == scores["eager"].keys()
+    for key, value in scores["eager"].items():
+        assert scores["compiled"][key] == pytest.approx(value, rel=1e-3, abs=1e-3), key
+    assert main(["eval", "--predictions", str(tmp_path), "--root", str(data / "kitti2015"), "--compile"]) == 2
+    assert "do not combine it with --compile" in capsys.readouterr().err
+
+
 def test_make_synthetic_rejects_bad_option(tmp_path, capsys):
     assert main(["make-synthetic", "--out", str(tmp_path / "x"), "--height", "4"]) == 2
     assert "height and width must be >= 8" in capsys.readouterr().err
