@@ -80,6 +80,38 @@ inline int64_t neighbour_index(int64_t t, int64_t d, int64_t n, bool replicate) 
   return (u >= 0 && u < n) ? u : -1;
 }
 
+// The float32 kernels' inputs: x (contiguous) and the mask as the ISA copies read it. A
+// channels-last mask ((B, h, w, 9 f^2) in memory: a pixel's logits contiguous) is read as is; any
+// other layout as a contiguous one, whose rows are transposed per chunk in cache, up to
+// kMaxTransposedLogits logits per pixel (factor 21; the per-thread buffer then stays within
+// 1 MiB); beyond that the mask is copied channels-last first. chan is the channel table of the
+// chunk transpositions (the forward's logits, the backward's logit gradients).
+struct Float32Inputs {
+  at::Tensor mask;
+  std::vector<int32_t> chan;
+  isa::UpsampleProblem problem{};
+
+  Float32Inputs(const at::Tensor& x, const at::Tensor& mask_in, int64_t factor, bool replicate) {
+    const int64_t nl = kNeighbours * factor * factor;
+    const bool transposed = !mask_in.is_contiguous(at::MemoryFormat::ChannelsLast) && nl <= kMaxTransposedLogits;
+    mask = transposed ? mask_in.contiguous() : mask_in.contiguous(at::MemoryFormat::ChannelsLast);
+    if (nl <= kMaxTransposedLogits)
+      for (int64_t k = 0; k < nl; ++k) chan.push_back(static_cast<int32_t>(k));
+    problem.x = x.const_data_ptr<float>();
+    problem.mask = mask.const_data_ptr<float>();
+    problem.mask_channels_last = !transposed;
+    problem.chan = chan.data();
+    problem.batch = x.size(0);
+    problem.channels = x.size(1);
+    problem.h = x.size(2);
+    problem.w = x.size(3);
+    problem.factor = factor;
+    problem.replicate = replicate;
+  }
+  Float32Inputs(const Float32Inputs&) = delete;  // problem points into mask and chan
+  Float32Inputs& operator=(const Float32Inputs&) = delete;
+};
+
 void forward_f32(const isa::UpsampleProblem& p) {
   const int64_t scratch = isa::convex_upsample_scratch_floats(p);
   at::parallel_for(0, p.batch * p.h, row_grain(p.channels, p.w, p.factor), [&](int64_t begin, int64_t end) {
@@ -136,31 +168,10 @@ at::Tensor convex_upsample_cpu(const at::Tensor& x_in, const at::Tensor& mask_in
   at::Tensor out = at::empty({B, C, factor * h, factor * w}, x_in.options());
   if (out.numel() == 0) return out;
   const at::Tensor x = x_in.contiguous();
-  // A channels-last mask ((B, h, w, 9 f^2) in memory: a pixel's logits contiguous) is read as is;
-  // any other layout as a contiguous one, whose rows the float32 kernel transposes in cache, up
-  // to kMaxTransposedLogits logits per pixel (factor 21; the per-thread buffer then stays within
-  // 1 MiB); beyond that the mask is copied channels-last first.
-  const bool transposed = !mask_in.is_contiguous(at::MemoryFormat::ChannelsLast) &&
-                          kNeighbours * factor * factor <= kMaxTransposedLogits;
   if (x.scalar_type() == at::kFloat) {
-    const at::Tensor mask = transposed ? mask_in.contiguous() : mask_in.contiguous(at::MemoryFormat::ChannelsLast);
-    const bool channels_last = !transposed;
-    std::vector<int32_t> chan;
-    if (!channels_last)
-      for (int64_t k = 0; k < kNeighbours * factor * factor; ++k) chan.push_back(static_cast<int32_t>(k));
-    isa::UpsampleProblem p{};
-    p.x = x.const_data_ptr<float>();
-    p.mask = mask.const_data_ptr<float>();
-    p.mask_channels_last = channels_last;
-    p.chan = chan.data();
-    p.batch = B;
-    p.channels = C;
-    p.h = h;
-    p.w = w;
-    p.factor = factor;
-    p.replicate = replicate;
-    p.out = out.mutable_data_ptr<float>();
-    forward_f32(p);
+    Float32Inputs in(x, mask_in, factor, replicate);
+    in.problem.out = out.mutable_data_ptr<float>();
+    forward_f32(in.problem);
   } else {
     const at::Tensor mask = mask_in.contiguous(at::MemoryFormat::ChannelsLast);
     forward_f64(x.const_data_ptr<double>(), mask.const_data_ptr<double>(), B, C, h, w, factor, replicate,
@@ -223,26 +234,10 @@ void backward_pixels_scalar(const at::Tensor& grad, const at::Tensor& x, const a
 // Per-pixel pass of the float32 backward in the copy of the active ISA.
 void backward_pixels_f32(const at::Tensor& grad, const at::Tensor& x, const at::Tensor& mask_in, int64_t factor,
                          bool replicate, at::Tensor& grad_mask, float* gpatch) {
-  const int64_t nl = kNeighbours * factor * factor;
-  // the forward's rule: a channels-last mask as is, else transposed per chunk up to kMaxTransposedLogits
-  const bool transposed = !mask_in.is_contiguous(at::MemoryFormat::ChannelsLast) && nl <= kMaxTransposedLogits;
-  const at::Tensor mask = transposed ? mask_in.contiguous() : mask_in.contiguous(at::MemoryFormat::ChannelsLast);
-  // the channel table of the chunk transpositions (logits and their gradients), used up to the limit
-  std::vector<int32_t> chan;
-  if (nl <= kMaxTransposedLogits)
-    for (int64_t k = 0; k < nl; ++k) chan.push_back(static_cast<int32_t>(k));
+  Float32Inputs in(x, mask_in, factor, replicate);
   isa::UpsampleBackwardProblem bp{};
-  isa::UpsampleProblem& p = bp.fwd;
-  p.x = x.const_data_ptr<float>();
-  p.mask = mask.const_data_ptr<float>();
-  p.mask_channels_last = !transposed;
-  p.chan = chan.data();
-  p.batch = x.size(0);
-  p.channels = x.size(1);
-  p.h = x.size(2);
-  p.w = x.size(3);
-  p.factor = factor;
-  p.replicate = replicate;
+  bp.fwd = in.problem;
+  const isa::UpsampleProblem& p = bp.fwd;
   bp.grad = grad.const_data_ptr<float>();
   bp.grad_mask = grad_mask.mutable_data_ptr<float>();
   bp.gpatch = gpatch;
