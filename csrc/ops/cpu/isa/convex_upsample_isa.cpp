@@ -120,6 +120,15 @@ void backward_pixel(const float* logits, const float* vals, const float* g, int6
     }
 }
 
+// Pixels ahead whose channels-last logits are prefetched: a pixel's run (9 f^2 floats) is read
+// neighbour by neighbour, a cache line in every f^2 / 16, which the hardware prefetchers miss.
+constexpr int64_t kPrefetchPixels = 2;
+
+inline void prefetch_run(const float* run, int64_t n) {
+  constexpr int64_t kLineFloats = 16;
+  for (int64_t i = 0; i < n; i += kLineFloats) __builtin_prefetch(run + i);
+}
+
 // The logits of pixels x0 .. x0 + nx - 1 of low-resolution row `row`: the first pixel's run of
 // 9 f^2, and in *step the distance to the next one. A channels-last mask is read as is; a
 // contiguous one's (9 f^2, nx) slab (channel stride h w) is transposed into logit_rows (nx
@@ -154,6 +163,7 @@ void convex_upsample_forward(const UpsampleProblem& p, int64_t row_begin, int64_
       int64_t logit_step;
       const float* logits = chunk_logits(p, row, x0, nx, logit_rows, &logit_step);
       for (int64_t x = x0; x < x0 + nx; ++x, logits += logit_step) {
+        if (p.mask_channels_last && x + kPrefetchPixels < w) prefetch_run(logits + kPrefetchPixels * logit_step, nlogits);
         gather_neighbours(xb, C, h, w, y, x, p.replicate, vals);
         mix_pixel(logits, vals, C, ff, up);
         for (int64_t c = 0; c < C; ++c)
@@ -185,6 +195,7 @@ void convex_upsample_backward_pixels(const UpsampleBackwardProblem& bp, int64_t 
       int64_t logit_step;
       const float* logits = chunk_logits(p, row, x0, nx, logit_rows, &logit_step);
       for (int64_t x = x0; x < x0 + nx; ++x, logits += logit_step) {
+        if (p.mask_channels_last && x + kPrefetchPixels < w) prefetch_run(logits + kPrefetchPixels * logit_step, nlogits);
         gather_neighbours(xb, C, h, w, y, x, p.replicate, vals);
         load_block(gb + f * x, C, f, plane, W, g);
         float* grad_logits = grad_transposed ? grad_rows + (x - x0) * QS : grad_rows;
