@@ -37,6 +37,10 @@ class DerivedCopy:
         return tuple((t.data_ptr(), None if t.is_inference() else t._version) for t in tensors) + (
             self.module.training,)
 
+    def __getstate__(self):
+        # a copy or pickle of the owner carries no cached copy: it is built again on first use
+        return {**self.__dict__, "_key": None, "_copy": None}
+
     def get(self) -> nn.Module:
         """The derived module, rebuilt if the original changed since the last call."""
         key = self._state_key()

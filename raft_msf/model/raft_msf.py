@@ -32,6 +32,7 @@ from .bf16 import Bf16Runner, cpu_has_native_bf16
 from .config import DispInit, MaskInit, RAFTMSFConfig
 from .derived import DerivedCopy
 from .encoder import BasicEncoder, fold_batch_norms
+from .packed import pack_convolutions
 from .update import UpdateBlock
 from .upsample import UpsamplePadding, convex_upsample
 
@@ -95,9 +96,15 @@ def _run_channels_last(encoder, x: Tensor) -> Tensor:
     return parts[0] if len(parts) == 1 else torch.cat(parts, dim=0)
 
 
-def _folded_if_eval(encoder: BasicEncoder) -> BasicEncoder:
-    """The encoder with its batch norms folded (eval mode), or the encoder itself (a sub-module left in training mode)."""
-    return encoder if encoder.training else fold_batch_norms(encoder)
+def _inference_copy(module: nn.Module) -> nn.Module:
+    """The float32 CPU inference copy of a stage: an encoder's batch norms folded, then every
+    convolution's weight packed for oneDNN (:mod:`.packed`). A stage with a sub-module left in
+    training mode runs as it is (its batch norms update their own statistics)."""
+    if any(m.training for m in module.modules()):
+        return module
+    if isinstance(module, BasicEncoder):
+        module = fold_batch_norms(module)
+    return pack_convolutions(module)
 
 
 class RAFTMSF(nn.Module):
@@ -185,14 +192,15 @@ class RAFTMSF(nn.Module):
         """
         module = getattr(self, name)
         if not self._native_bf16(like):
-            call = module if method == "forward" else getattr(module, method)
-            if name in ("fnet", "cnet") and self._channels_last(like):
-                if torch.compiler.is_compiling():  # the copy's cache key (version counters) is not traceable
-                    return functools.partial(_run_channels_last, call)
-                copies = self.__dict__.setdefault("_folded_encoders", {})
+            channels_last = self._channels_last(like)
+            if channels_last and not torch.compiler.is_compiling():  # the copy's cache key is not traceable
+                copies = self.__dict__.setdefault("_inference_copies", {})
                 if name not in copies or copies[name].module is not module:
-                    copies[name] = DerivedCopy(module, _folded_if_eval)
-                return functools.partial(_run_channels_last, copies[name].get())
+                    copies[name] = DerivedCopy(module, _inference_copy)
+                module = copies[name].get()
+            call = module if method == "forward" else getattr(module, method)
+            if name in ("fnet", "cnet") and channels_last:
+                return functools.partial(_run_channels_last, call)
             return call
         runners = self.__dict__.setdefault("_bf16_runners", {})
         if name not in runners or runners[name].module is not module:
@@ -204,9 +212,12 @@ class RAFTMSF(nn.Module):
     def _channels_last(self, like: Tensor) -> bool:
         """The encoders run channels-last in this call: float32 CPU inference (no autograd, no autocast, not the bf16 path).
 
-        They also run image by image (:func:`_run_channels_last`) and with the context encoder's
-        batch norms folded into its convolutions (:func:`~raft_msf.model.encoder.fold_batch_norms`,
-        a copy rebuilt whenever the weights change).
+        They also run image by image (:func:`_run_channels_last`), and every stage runs as an
+        inference copy (:func:`_inference_copy`, rebuilt whenever the weights change): the context
+        encoder's batch norms folded into its convolutions
+        (:func:`~raft_msf.model.encoder.fold_batch_norms`) and every convolution's weight packed
+        for oneDNN (:func:`~raft_msf.model.packed.pack_convolutions`). The mask head runs
+        channels-last too (:meth:`UpdateBlock.forward`).
 
         oneDNN's channels-last convolutions are faster on CPUs for these layers (1.1-1.5x per
         layer, encoders 1.35x at 256x832, AMD EPYC; benchmarks/model_ops.py), and the encoders'
@@ -330,6 +341,7 @@ class RAFTMSF(nn.Module):
             # the GRU's per-image constants; bf16 on the bf16 path, as the update block's copy takes them
             context = self._stage("update_block", fmap1, "prepare", float_outputs=False)(inp)
         sf = fmap1.new_zeros(b, 3, h8, w8)
+        channels_last = self._channels_last(fmap1)  # the mask head's layout (UpdateBlock.forward)
 
         disps, sfs, flows = [], [], []
         for itr in range(iters):
@@ -348,7 +360,7 @@ class RAFTMSF(nn.Module):
             output = itr == iters - 1 or not final_only
             with record_function("raft_msf.update"), self._autocast(fmap1):
                 net, mask, delta_logit, delta_sf = self._stage("update_block", fmap1)(
-                    net, context, corr, flow8.detach(), logit_in, sf, output)
+                    net, context, corr, flow8.detach(), logit_in, sf, output, channels_last)
             base = disp_logit if (itr == 0 and cfg.disp_init_grad) else logit_in
             disp_logit = base + delta_logit.float()
             sf = sf + cfg.sf_update_scale * delta_sf.float()

@@ -1,4 +1,4 @@
-"""The float32 CPU inference path runs the encoders channels-last (RAFTMSF._channels_last)."""
+"""The float32 CPU inference path runs the encoders and the mask head channels-last (RAFTMSF._channels_last)."""
 
 from unittest import mock
 
@@ -79,9 +79,9 @@ def test_inference_runs_a_folded_context_encoder_rebuilt_when_the_weights_change
 
     got, want = run()
     torch.testing.assert_close(got, want, rtol=1e-3, atol=1e-3)
-    folded = model._folded_encoders["cnet"].get()
+    folded = model._inference_copies["cnet"].get()
     assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in folded.modules())
-    assert model._folded_encoders["fnet"].get() is model.fnet  # instance norms: nothing to fold
+    assert any(isinstance(m, torch.nn.BatchNorm2d) for m in model.cnet.modules())  # the original kept
     with torch.no_grad():
         model.cnet.norm1.running_mean.add_(3.0)  # a changed statistic must reach the folded copy
     got2, want2 = run()
@@ -96,4 +96,45 @@ def test_a_context_encoder_left_in_training_mode_runs_unfolded():
     with torch.no_grad():
         out = model(img1, img2, intrinsics(1, 32, 64))
     assert torch.isfinite(out.flow[-1]).all()
-    assert model._folded_encoders["cnet"].get() is model.cnet
+    assert model._inference_copies["cnet"].get() is model.cnet
+
+
+def _update_inputs(model, batch=2, h=4, w=8):
+    cfg = model.config
+    g = torch.Generator().manual_seed(1)
+    corr_channels = cfg.corr_levels * (2 * cfg.corr_radius + 1) ** 2
+    shapes = [(cfg.hidden_dim,), (corr_channels,), (2,), (1,), (3,)]
+    net, corr, flow, disp, sf = (torch.randn(batch, *c, h, w, generator=g) for c in shapes)
+    context = model.update_block.prepare(torch.randn(batch, cfg.context_dim, h, w, generator=g))
+    return net, context, corr, flow, disp, sf
+
+
+def test_mask_head_channels_last_gives_the_contiguous_mask():
+    model = tiny_model().eval()
+    args = _update_inputs(model)
+    with torch.no_grad():
+        want = model.update_block(*args, True, False)
+        got = model.update_block(*args, True, True)
+    assert got[1].is_contiguous(memory_format=torch.channels_last) and not got[1].is_contiguous()
+    assert want[1].is_contiguous()
+    for a, b in zip(got, want):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+
+
+def test_inference_upsamples_with_a_channels_last_mask():
+    model = tiny_model().eval()
+    img1, img2 = smooth_pair(1, 32, 64)
+    K = intrinsics(1, 32, 64)
+    layouts = []
+    upsample = raft_msf_module.convex_upsample
+
+    def spy(x, mask, *rest):
+        layouts.append(mask.is_contiguous(memory_format=torch.channels_last) and not mask.is_contiguous())
+        return upsample(x, mask, *rest)
+
+    with torch.no_grad(), mock.patch.object(raft_msf_module, "convex_upsample", spy):
+        model(img1, img2, K)
+        with mock.patch.object(raft_msf_module.RAFTMSF, "_channels_last", lambda self, like: False):
+            model(img1, img2, K)
+    iters = model.config.iters
+    assert layouts == [True] * iters + [False] * iters

@@ -355,8 +355,9 @@ def test_whole_model_compiles_fullgraph_and_matches_eager():
     with torch.no_grad():
         eager = model(img1, img2, K)
         compiled = torch.compile(model, fullgraph=True, backend="aot_eager")(img1, img2, K)
+    # eager inference runs the packed inference copies, the compiled graph the modules: float reassociation
     for x, y in zip(eager.disp + eager.sf + eager.flow, compiled.disp + compiled.sf + compiled.flow):
-        torch.testing.assert_close(y, x, rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(y, x, rtol=1e-4, atol=1e-5)
 
     def loss(fwd, bwd):
         return sum(d.mean() for d in fwd.disp + bwd.disp) + sum(s.abs().mean() for s in fwd.sf + bwd.sf)

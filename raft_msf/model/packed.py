@@ -1,0 +1,115 @@
+"""Convolutions with their weights packed once into oneDNN's blocked layout (float32 CPU inference).
+
+ATen's CPU convolution hands oneDNN a plain (OIHW) weight and oneDNN reorders it into its
+blocked layout on every call. :class:`PackedConv2d` does that reorder once, when the copy is
+built, and then calls oneDNN with the packed weight (``torch.ops.mkldnn``, the ops inductor's
+CPU backend uses). The arithmetic is oneDNN's either way; results agree within float
+tolerance (reassociation). Outputs come back channels-last, oneDNN's layout.
+
+:func:`pack_convolutions` makes the packed copy of a module (the original is not touched).
+:class:`~raft_msf.model.RAFTMSF` uses it for float32 CPU inference, where it made a 256x832
+call 1.06x faster (AMD EPYC, 2 threads; benchmarks/README.md); training, autograd, other devices
+and ``torch.compile`` keep the modules as they are.
+"""
+
+from __future__ import annotations
+
+import copy
+from typing import List
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+__all__ = ["PackedConv2d", "packing_available", "pack_convolutions"]
+
+
+def packing_available() -> bool:
+    """True when this torch build has oneDNN enabled and the packing ops (not on every platform)."""
+    ops = torch.ops.mkldnn
+    return (torch.backends.mkldnn.is_available() and torch.backends.mkldnn.enabled
+            and hasattr(ops, "_reorder_convolution_weight") and hasattr(ops, "_convolution_pointwise"))
+
+
+def _packable(conv: nn.Module) -> bool:
+    return (type(conv) is nn.Conv2d and conv.padding_mode == "zeros" and not isinstance(conv.padding, str)
+            and conv.weight.dtype == torch.float32 and conv.weight.device.type == "cpu")
+
+
+class PackedConv2d(nn.Module):
+    """Inference-only copy of a float32 CPU :class:`torch.nn.Conv2d` with its weight packed for oneDNN.
+
+    ``weight`` and ``bias`` stay as the original's (dense; e.g. the GRU reads its convolutions'
+    weights), ``packed_weight`` is the reordered copy the forward uses. No autograd.
+
+    Args:
+        conv: a float32 CPU ``nn.Conv2d`` with zero padding given as numbers.
+
+    Shape:
+        - Input: (B, C_in, H, W), any memory format.
+        - Output: (B, C_out, H_out, W_out) as ``conv`` computes it, channels-last.
+    """
+
+    def __init__(self, conv: nn.Conv2d):
+        super().__init__()
+        if not _packable(conv):
+            raise ValueError(f"conv must be a float32 CPU nn.Conv2d with numeric zero padding, got {conv!r}")
+        self.in_channels, self.out_channels = conv.in_channels, conv.out_channels
+        self.kernel_size, self.groups = conv.kernel_size, conv.groups
+        self.stride, self.padding, self.dilation = conv.stride, conv.padding, conv.dilation
+        self.weight = nn.Parameter(conv.weight.detach().clone(), requires_grad=False)
+        self.bias = None if conv.bias is None else nn.Parameter(conv.bias.detach().clone(), requires_grad=False)
+        self._pack()
+
+    def _pack(self) -> None:
+        with torch.no_grad():
+            self.packed_weight = torch.ops.mkldnn._reorder_convolution_weight(
+                self.weight, self._list(self.padding), self._list(self.stride), self._list(self.dilation), self.groups)
+
+    # oneDNN tensors have no storage to copy or pickle: copies carry the dense weight and pack it again.
+    def __getstate__(self):
+        state = super().__getstate__().copy()
+        del state["packed_weight"]
+        return state
+
+    def __setstate__(self, state) -> None:
+        super().__setstate__(state)
+        self._pack()
+
+    @staticmethod
+    def _list(values) -> List[int]:
+        return [int(v) for v in values]
+
+    def forward(self, x: Tensor) -> Tensor:
+        if x.dim() != 4 or x.shape[1] != self.in_channels:
+            raise ValueError(f"x must be (B, {self.in_channels}, H, W), got {tuple(x.shape)}")
+        if torch.is_grad_enabled() and x.requires_grad:
+            raise RuntimeError("PackedConv2d is inference-only (no autograd); use the original nn.Conv2d")
+        if x.dtype != torch.float32 or x.device.type != "cpu" or not torch.backends.mkldnn.enabled:
+            # the packed weight serves float32 CPU oneDNN only
+            return F.conv2d(x, self.weight.to(x), None if self.bias is None else self.bias.to(x),
+                            self.stride, self.padding, self.dilation, self.groups)
+        return torch.ops.mkldnn._convolution_pointwise(
+            x, self.packed_weight, self.bias, self._list(self.padding), self._list(self.stride),
+            self._list(self.dilation), self.groups, "none", [], "")
+
+    def extra_repr(self) -> str:
+        return (f"{self.in_channels}, {self.out_channels}, kernel_size={self.kernel_size}, stride={self.stride}, "
+                f"padding={self.padding}, dilation={self.dilation}, groups={self.groups}, bias={self.bias is not None}")
+
+
+def pack_convolutions(module: nn.Module) -> nn.Module:
+    """A copy of ``module`` with every packable ``nn.Conv2d`` (float32, CPU, zero padding) a :class:`PackedConv2d`.
+
+    Other convolutions stay as they are; so does everything when :func:`packing_available` is
+    False. The copy is for inference: build it again after the original's weights change
+    (:class:`~raft_msf.model.derived.DerivedCopy` does).
+    """
+    packed = copy.deepcopy(module)
+    if not packing_available():
+        return packed
+    targets = [(parent, name, child) for parent in packed.modules() for name, child in parent.named_children()
+               if _packable(child)]
+    for parent, name, child in targets:
+        setattr(parent, name, PackedConv2d(child))
+    return packed

@@ -1,0 +1,156 @@
+"""Convolutions with oneDNN-packed weights (raft_msf.model.packed) and the model's inference copies."""
+
+import copy
+import io
+
+import pytest
+import torch
+from torch import nn
+
+from raft_msf.model.packed import PackedConv2d, pack_convolutions, packing_available
+from tests.model._builders import intrinsics, smooth_pair, tiny_model
+
+pytestmark = pytest.mark.skipif(not packing_available(), reason="this torch build has no oneDNN packing ops")
+
+CONVS = [
+    dict(in_channels=8, out_channels=16, kernel_size=3, padding=1),
+    dict(in_channels=8, out_channels=12, kernel_size=(1, 5), padding=(0, 2), bias=False),
+    dict(in_channels=8, out_channels=8, kernel_size=(5, 1), padding=(2, 0), stride=2),
+    dict(in_channels=8, out_channels=16, kernel_size=7, padding=3, stride=2),
+    dict(in_channels=8, out_channels=8, kernel_size=3, padding=2, dilation=2, groups=4),
+    dict(in_channels=6, out_channels=576, kernel_size=1),
+]
+
+
+@pytest.mark.parametrize("kwargs", CONVS)
+@pytest.mark.parametrize("channels_last", [False, True])
+def test_packed_conv_matches_conv2d(kwargs, channels_last):
+    torch.manual_seed(0)
+    conv = nn.Conv2d(**kwargs)
+    packed = PackedConv2d(conv)
+    x = torch.randn(2, kwargs["in_channels"], 13, 22)
+    if channels_last:
+        x = x.contiguous(memory_format=torch.channels_last)
+    with torch.no_grad():
+        want, got = conv(x), packed(x)
+    assert got.shape == want.shape and got.dtype == torch.float32
+    assert got.is_contiguous(memory_format=torch.channels_last)
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+
+
+def test_packed_conv_keeps_the_dense_weights():
+    conv = nn.Conv2d(4, 6, 3, padding=1)
+    packed = PackedConv2d(conv)
+    assert set(packed.state_dict()) == {"weight", "bias"}
+    torch.testing.assert_close(packed.weight, conv.weight)
+    assert packed.weight.data_ptr() != conv.weight.data_ptr() and not packed.weight.requires_grad
+    assert packed.padding == conv.padding and packed.stride == conv.stride
+
+
+def test_packed_conv_other_dtype_takes_the_dense_weight():
+    conv = nn.Conv2d(4, 6, 3, padding=1).double()
+    packed = PackedConv2d(nn.Conv2d(4, 6, 3, padding=1))
+    packed.load_state_dict({k: v.float() for k, v in conv.state_dict().items()})
+    x = torch.randn(1, 4, 8, 8, dtype=torch.float64)
+    with torch.no_grad():
+        torch.testing.assert_close(packed(x), conv(x), rtol=1e-6, atol=1e-6)
+
+
+def test_packed_conv_errors():
+    with pytest.raises(ValueError, match="conv must be a float32 CPU nn.Conv2d"):
+        PackedConv2d(nn.Conv2d(4, 4, 3, padding=1, padding_mode="replicate"))
+    with pytest.raises(ValueError, match="conv must be a float32 CPU nn.Conv2d"):
+        PackedConv2d(nn.Conv2d(4, 4, 3, padding="same"))
+    with pytest.raises(ValueError, match="conv must be a float32 CPU nn.Conv2d"):
+        PackedConv2d(nn.Conv2d(4, 4, 3).double())
+    packed = PackedConv2d(nn.Conv2d(4, 6, 3))
+    with pytest.raises(ValueError, match=r"x must be \(B, 4, H, W\), got \(1, 5, 8, 8\)"):
+        packed(torch.randn(1, 5, 8, 8))
+    with pytest.raises(ValueError, match=r"x must be \(B, 4, H, W\), got \(4, 8, 8\)"):
+        packed(torch.randn(4, 8, 8))
+    with pytest.raises(RuntimeError, match="inference-only"):
+        packed(torch.randn(1, 4, 8, 8, requires_grad=True))
+
+
+def test_packed_conv_copies_and_pickles():
+    conv = nn.Conv2d(4, 6, 3, padding=1)
+    packed = PackedConv2d(conv)
+    buf = io.BytesIO()
+    torch.save(packed, buf)
+    buf.seek(0)
+    x = torch.randn(1, 4, 9, 9)
+    with torch.no_grad():
+        want = conv(x)
+        for other in (copy.deepcopy(packed), torch.load(buf, weights_only=False)):
+            torch.testing.assert_close(other(x), want, rtol=1e-5, atol=1e-5)
+
+
+def test_pack_convolutions_replaces_only_packable_convs_of_a_copy():
+    torch.manual_seed(0)
+    net = nn.Sequential(nn.Conv2d(3, 8, 3, padding=1), nn.ReLU(),
+                        nn.Sequential(nn.Conv2d(8, 8, 3, padding=1, padding_mode="replicate"), nn.Conv2d(8, 4, 1)))
+    packed = pack_convolutions(net)
+    kinds = [type(m).__name__ for m in packed.modules() if "Conv" in type(m).__name__]
+    assert kinds == ["PackedConv2d", "Conv2d", "PackedConv2d"]
+    assert [type(m).__name__ for m in net.modules() if "Conv" in type(m).__name__] == ["Conv2d"] * 3
+    x = torch.randn(2, 3, 10, 12)
+    with torch.no_grad():
+        torch.testing.assert_close(packed(x), net(x), rtol=1e-5, atol=1e-5)
+
+
+def test_packed_conv_with_onednn_disabled_takes_the_dense_weight(monkeypatch):
+    conv = nn.Conv2d(4, 6, 3, padding=1)
+    packed = PackedConv2d(conv)
+    calls = []
+    monkeypatch.setattr(torch.nn.functional, "conv2d", lambda *a: calls.append(a) or torch.conv2d(*a))
+    monkeypatch.setattr(torch.backends.mkldnn, "enabled", False)
+    x = torch.randn(1, 4, 9, 9)
+    with torch.no_grad():
+        got = packed(x)
+    assert len(calls) == 1
+    torch.testing.assert_close(got, conv(x).detach(), rtol=1e-5, atol=1e-5)
+
+
+def test_pack_convolutions_without_onednn_copies_as_is(monkeypatch):
+    net = nn.Sequential(nn.Conv2d(3, 8, 3, padding=1))
+    monkeypatch.setattr(torch.backends.mkldnn, "enabled", False)
+    assert not packing_available()
+    packed = pack_convolutions(net)
+    assert type(packed[0]) is nn.Conv2d and packed[0] is not net[0]
+
+
+def test_model_inference_runs_packed_copies_and_the_model_still_copies():
+    model = tiny_model().eval()
+    img1, img2 = smooth_pair(1, 32, 64)
+    K = intrinsics(1, 32, 64)
+    with torch.no_grad():
+        got = model(img1, img2, K)
+    copies = model._inference_copies
+    assert set(copies) == {"fnet", "cnet", "disp_init_head", "update_block"}
+    for name, derived in copies.items():
+        assert any(isinstance(m, PackedConv2d) for m in derived.get().modules()), name
+    assert not any(isinstance(m, PackedConv2d) for m in model.modules())  # the originals stay
+    with torch.enable_grad():  # autograd: the modules themselves
+        want = model(img1, img2, K)
+    for a, b in zip(got.flow + got.disp + got.sf, want.flow + want.disp + want.sf):
+        torch.testing.assert_close(a, b, rtol=1e-3, atol=1e-3)
+    twin = copy.deepcopy(model)  # the cached copies are not copied (oneDNN tensors have no storage)
+    buf = io.BytesIO()
+    torch.save(model, buf)
+    with torch.no_grad():
+        again = twin(img1, img2, K)
+    torch.testing.assert_close(again.flow[-1], got.flow[-1])
+
+
+def test_model_inference_copy_follows_the_weights():
+    model = tiny_model().eval()
+    img1, img2 = smooth_pair(1, 32, 64)
+    K = intrinsics(1, 32, 64)
+    with torch.no_grad():
+        before = model(img1, img2, K).disp[-1]
+        model.update_block.disp_head[-1].bias.add_(0.5)  # must reach the packed update block
+        after = model(img1, img2, K).disp[-1]
+    with torch.enable_grad():
+        want = model(img1, img2, K).disp[-1]
+    assert not torch.allclose(after, before)
+    torch.testing.assert_close(after, want.detach(), rtol=1e-3, atol=1e-3)
