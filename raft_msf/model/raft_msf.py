@@ -216,8 +216,8 @@ class RAFTMSF(nn.Module):
         inference copy (:func:`_inference_copy`, rebuilt whenever the weights change): the context
         encoder's batch norms folded into its convolutions
         (:func:`~raft_msf.model.encoder.fold_batch_norms`) and every convolution's weight packed
-        for oneDNN (:func:`~raft_msf.model.packed.pack_convolutions`). The mask head runs
-        channels-last too (:meth:`UpdateBlock.forward`).
+        for oneDNN (:func:`~raft_msf.model.packed.pack_convolutions`). The update block's
+        heads (the mask head's too) run on a channels-last hidden state (:meth:`UpdateBlock.forward`).
 
         oneDNN's channels-last convolutions are faster on CPUs for these layers (1.1-1.5x per
         layer, encoders 1.35x at 256x832, AMD EPYC; benchmarks/model_ops.py), and the encoders'
@@ -341,7 +341,7 @@ class RAFTMSF(nn.Module):
             # the GRU's per-image constants; bf16 on the bf16 path, as the update block's copy takes them
             context = self._stage("update_block", fmap1, "prepare", float_outputs=False)(inp)
         sf = fmap1.new_zeros(b, 3, h8, w8)
-        channels_last = self._channels_last(fmap1)  # the mask head's layout (UpdateBlock.forward)
+        channels_last = self._channels_last(fmap1)  # the heads' layout (UpdateBlock.forward)
 
         disps, sfs, flows = [], [], []
         for itr in range(iters):

@@ -233,18 +233,18 @@ class UpdateBlock(nn.Module):
 
     def forward(self, net: Tensor, context: GRUContext, corr: Tensor, flow: Tensor, disp_logit: Tensor,
                 sf: Tensor, need_mask: bool = True,
-                mask_channels_last: bool = False) -> Tuple[Tensor, Optional[Tensor], Tensor, Tensor]:
+                heads_channels_last: bool = False) -> Tuple[Tensor, Optional[Tensor], Tensor, Tensor]:
         """``need_mask=False`` skips the mask head (mask None): an iteration whose output is not upsampled.
 
-        ``mask_channels_last=True`` runs the mask head on a channels-last copy of the hidden state
-        and returns the mask channels-last: the float32 CPU inference layout, in which oneDNN's
-        convolutions and the convex_upsample kernel are faster (benchmarks/README.md). The values
-        equal the contiguous run's within float tolerance.
+        ``heads_channels_last=True`` runs the three heads on one channels-last copy of the new
+        hidden state, so their outputs (the mask included) come back channels-last: the float32
+        CPU inference layout, in which oneDNN's convolutions and the convex_upsample kernel are
+        faster (benchmarks/README.md). The values equal the contiguous run's within float tolerance.
         """
         motion = self.encoder(corr, flow, disp_logit, sf)
         net = self.gru.step(net, motion, context)
-        if not need_mask:
-            return net, None, self.disp_head(net), self.sf_head(net)
-        mask_in = net.detach() if self.mask_detach else net
-        mask = self.mask(mask_in.contiguous(memory_format=torch.channels_last) if mask_channels_last else mask_in)
-        return net, mask, self.disp_head(net), self.sf_head(net)
+        heads_in = net.contiguous(memory_format=torch.channels_last) if heads_channels_last else net
+        mask = None
+        if need_mask:
+            mask = self.mask(heads_in.detach() if self.mask_detach else heads_in)
+        return net, mask, self.disp_head(heads_in), self.sf_head(heads_in)

@@ -109,14 +109,16 @@ def _update_inputs(model, batch=2, h=4, w=8):
     return net, context, corr, flow, disp, sf
 
 
-def test_mask_head_channels_last_gives_the_contiguous_mask():
+def test_heads_channels_last_give_the_contiguous_outputs():
     model = tiny_model().eval()
     args = _update_inputs(model)
     with torch.no_grad():
-        want = model.update_block(*args, True, False)
-        got = model.update_block(*args, True, True)
-    assert got[1].is_contiguous(memory_format=torch.channels_last) and not got[1].is_contiguous()
-    assert want[1].is_contiguous()
+        want = model.update_block(*args, need_mask=True, heads_channels_last=False)
+        got = model.update_block(*args, need_mask=True, heads_channels_last=True)
+    for out in got[1:]:  # mask, disparity and scene-flow updates (the disparity's single channel is both)
+        assert out.is_contiguous(memory_format=torch.channels_last)
+    assert not got[1].is_contiguous() and not got[3].is_contiguous()
+    assert got[0].is_contiguous() and all(out.is_contiguous() for out in want)
     for a, b in zip(got, want):
         torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
 
