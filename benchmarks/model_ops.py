@@ -47,6 +47,7 @@ from raft_msf.losses._utils import channel_norm  # noqa: E402
 import raft_msf.ops as ops  # noqa: E402
 from raft_msf.model import RAFTMSF, SepConvGRU, load_config  # noqa: E402
 from raft_msf.model.encoder import InstanceNorm2d, fold_batch_norms  # noqa: E402
+from raft_msf.model.packed import PackedConv2d, pack_convolutions, packing_available  # noqa: E402
 from raft_msf.model.raft_msf import _run_channels_last  # noqa: E402
 from raft_msf.model.update import _tanh_  # noqa: E402
 
@@ -146,6 +147,9 @@ def layout_cases(config, h, w, min_run_time):
     convs = [  # (in, out, kernel, stride, input height, input width)
         (3, d0, 7, 2, h, w), (d0, d0, 3, 1, h // 2, w // 2), (d1, d1, 3, 1, h // 4, w // 4), (d2, d2, 3, 1, h8, w8),
         (corr, cfg.motion_corr_dims[0], 1, 1, h8, w8), (hd + cd, hd + cd, (1, 5), 1, h8, w8),
+        (1, cfg.motion_state_dims[0], 7, 1, h8, w8), (3, cfg.motion_state_dims[0], 7, 1, h8, w8),  # state branches
+        (hd, cfg.head_dims[0], 3, 1, h8, w8),  # a head's first
+        (hd, cfg.mask_dim, 3, 1, h8, w8), (cfg.mask_dim, 9 * 8 ** 2, 1, 1, h8, w8),  # the mask head
     ]
     rows = []
     with torch.no_grad():
@@ -156,10 +160,15 @@ def layout_cases(config, h, w, min_run_time):
             x = torch.randn(1, cin, ih, iw, generator=torch.Generator().manual_seed(1))
             xc = x.contiguous(memory_format=CL)
             torch.testing.assert_close(conv(xc), conv(x), rtol=1e-4, atol=1e-4)
+            impls = [("contiguous", conv, x), ("channels-last", conv, xc)]
+            if packing_available():
+                packed = PackedConv2d(conv)
+                torch.testing.assert_close(packed(xc), conv(x), rtol=1e-4, atol=1e-4)
+                impls.append(("channels-last, packed (model's)", packed, xc))
             ks = "x".join(map(str, k)) if isinstance(k, tuple) else f"{k}x{k}"
-            for impl, inp in (("contiguous", x), ("channels-last", xc)):
+            for impl, fn, inp in impls:
                 rows.append({"case": f"conv {cin}->{cout} {ks}/{stride} at {ih}x{iw}", "impl": impl,
-                             "fwd_ms": _ms(lambda: conv(inp), min_run_time), "fwd_bwd_ms": None})
+                             "fwd_ms": _ms(lambda: fn(inp), min_run_time), "fwd_bwd_ms": None})
         x = torch.randn(1, d0, h // 2, w // 2, generator=torch.Generator().manual_seed(2))
         xc = x.contiguous(memory_format=CL)
         ref, ours = torch.nn.InstanceNorm2d(d0), InstanceNorm2d(d0)
@@ -191,16 +200,21 @@ def layout_cases(config, h, w, min_run_time):
         fwd = {name: _ms(lambda: encoders(layout), min_run_time)
                for name, layout in (("contiguous", torch.contiguous_format), ("channels-last", CL))}
         pair_cl = pair.contiguous(memory_format=CL)
+        fnet_packed = pack_convolutions(model.fnet)  # an unpacked copy where packing_available() is False
         fnet_runs = (("batch of 2", lambda: model.fnet(pair_cl).contiguous()),
-                     ("image by image (the model's)", lambda: _run_channels_last(model.fnet, pair)))
-        torch.testing.assert_close(fnet_runs[1][1](), fnet_runs[0][1](), rtol=1e-4, atol=1e-4)
+                     ("image by image", lambda: _run_channels_last(model.fnet, pair)),
+                     ("image by image, packed (model's)", lambda: _run_channels_last(fnet_packed, pair)))
+        for _, fn in fnet_runs[1:]:
+            torch.testing.assert_close(fn(), fnet_runs[0][1](), rtol=1e-4, atol=1e-4)
         for impl, fn in fnet_runs:
             rows.append({"case": f"fnet on the pair, channels-last {h}x{w}", "impl": impl,
                          "fwd_ms": _ms(fn, min_run_time), "fwd_bwd_ms": None})
         img1_cl = img1.contiguous(memory_format=CL)
         folded = fold_batch_norms(model.cnet)
-        torch.testing.assert_close(folded(img1_cl), model.cnet(img1_cl), rtol=1e-4, atol=1e-4)
-        for impl, enc in (("batch norms", model.cnet), ("folded (the model's)", folded)):
+        folded_packed = pack_convolutions(folded)
+        for enc in (folded, folded_packed):
+            torch.testing.assert_close(enc(img1_cl), model.cnet(img1_cl), rtol=1e-4, atol=1e-4)
+        for impl, enc in (("batch norms", model.cnet), ("folded", folded), ("folded, packed (model's)", folded_packed)):
             rows.append({"case": f"cnet eval, channels-last {h}x{w}", "impl": impl,
                          "fwd_ms": _ms(lambda: enc(img1_cl), min_run_time), "fwd_bwd_ms": None})
         x = torch.randn(1, hd, h8, w8, generator=torch.Generator().manual_seed(4))
@@ -252,14 +266,15 @@ def main(argv=None) -> int:
     config = "small" if args.quick else "raft_msf"
     rows += layout_cases(config, h, w, min_run_time)
     share = conv_share(config, h, w, 2 if args.quick else 10)
-    print(f"{'case':42s} {'implementation':30s} {'fwd ms':>9s} {'fwd+bwd ms':>11s}")
+    print(f"{'case':42s} {'implementation':36s} {'fwd ms':>9s} {'fwd+bwd ms':>11s}")
     for r in rows:
         both = "-" if r["fwd_bwd_ms"] is None else f"{r['fwd_bwd_ms']:.2f}"
-        print(f"{r['case']:42s} {r['impl']:30s} {r['fwd_ms']:9.2f} {both:>11s}")
+        print(f"{r['case']:42s} {r['impl']:36s} {r['fwd_ms']:9.2f} {both:>11s}")
     print(f"release-formulation inference {h}x{w} ({share['config']}, {share['iters']} iterations): "
           f"{share['profiled_s']:.3f} s profiled, convolutions {share['convolution_s']:.3f} s "
           f"({100 * share['share']:.0f} %): a float32 speed-up that keeps these convolutions is at most "
-          f"{share['bound']:.2f}x (the GRU rows above remove a third of the GRU's)")
+          f"{share['bound']:.2f}x (the GRU rows above remove a third of the GRU's; the model's inference "
+          f"copies run the others with weights packed once, faster than these calls)")
     meta = common.metadata()
     meta["wall_s"] = time.perf_counter() - started
     out = Path(args.out) if args.out else common.ROOT / "benchmarks" / "results" / (
