@@ -7,10 +7,11 @@ CPU backend uses). The arithmetic is oneDNN's either way; results agree within f
 tolerance (reassociation). Outputs come back channels-last, oneDNN's layout.
 
 :func:`pack_convolutions` makes the packed copy of a module (the original is not touched).
-:class:`~raft_msf.model.RAFTMSF` uses it for float32 CPU inference: a 256x832 call ran 1.03-1.07x
-faster (AMD EPYC, 2 threads, interleaved A/B; benchmarks/README.md), mostly in the update block's
-small convolutions (the 7x7 ones over 1-3 state channels 0.9-1.2 -> 0.5-0.6 ms each). Training,
-autograd, other devices and ``torch.compile`` keep the modules as they are.
+:class:`~raft_msf.model.RAFTMSF` packs its 1/8-resolution stages (disparity-init head, update
+block) for float32 CPU inference, where the update block's many small convolutions pay ATen's
+per-call reorder most (the 7x7 ones over 1-3 state channels: 0.9-1.2 -> 0.5-0.6 ms each, AMD
+EPYC, 2 threads; benchmarks/README.md). Training, autograd, other devices and ``torch.compile``
+keep the modules as they are.
 """
 
 from __future__ import annotations

@@ -97,13 +97,15 @@ def _run_channels_last(encoder, x: Tensor) -> Tensor:
 
 
 def _inference_copy(module: nn.Module) -> nn.Module:
-    """The float32 CPU inference copy of a stage: an encoder's batch norms folded, then every
-    convolution's weight packed for oneDNN (:mod:`.packed`). A stage with a sub-module left in
-    training mode runs as it is (its batch norms update their own statistics)."""
+    """The float32 CPU inference copy of a stage: an encoder with its batch norms folded, the 1/8
+    resolution stages (disparity-init head, update block) with every convolution's weight packed
+    for oneDNN (:mod:`.packed`). The encoders stay unpacked: packed, they measured no faster (fnet alone
+    0.94x, cnet 1.02x, a whole 256x832 call 1.00x; AMD EPYC, benchmarks/README.md). A stage with a sub-module left in training mode runs
+    as it is (its batch norms update their own statistics)."""
     if any(m.training for m in module.modules()):
         return module
     if isinstance(module, BasicEncoder):
-        module = fold_batch_norms(module)
+        return fold_batch_norms(module)
     return pack_convolutions(module)
 
 
@@ -215,8 +217,8 @@ class RAFTMSF(nn.Module):
         They also run image by image (:func:`_run_channels_last`), and every stage runs as an
         inference copy (:func:`_inference_copy`, rebuilt whenever the weights change): the context
         encoder's batch norms folded into its convolutions
-        (:func:`~raft_msf.model.encoder.fold_batch_norms`) and every convolution's weight packed
-        for oneDNN (:func:`~raft_msf.model.packed.pack_convolutions`). The update block's
+        (:func:`~raft_msf.model.encoder.fold_batch_norms`), the 1/8-resolution stages' convolution
+        weights packed for oneDNN (:func:`~raft_msf.model.packed.pack_convolutions`). The update block's
         heads (the mask head's too) run on a channels-last hidden state (:meth:`UpdateBlock.forward`).
 
         oneDNN's channels-last convolutions are faster on CPUs for these layers (1.1-1.5x per

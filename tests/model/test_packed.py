@@ -127,8 +127,9 @@ def test_model_inference_runs_packed_copies_and_the_model_still_copies():
         got = model(img1, img2, K)
     copies = model._inference_copies
     assert set(copies) == {"fnet", "cnet", "disp_init_head", "update_block"}
-    for name, derived in copies.items():
-        assert any(isinstance(m, PackedConv2d) for m in derived.get().modules()), name
+    for name, derived in copies.items():  # the 1/8-resolution stages packed, the encoders not
+        packed = any(isinstance(m, PackedConv2d) for m in derived.get().modules())
+        assert packed == (name in ("disp_init_head", "update_block")), name
     assert not any(isinstance(m, PackedConv2d) for m in model.modules())  # the originals stay
     with torch.enable_grad():  # autograd: the modules themselves
         want = model(img1, img2, K)
