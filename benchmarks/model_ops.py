@@ -164,7 +164,7 @@ def layout_cases(config, h, w, min_run_time):
             if packing_available():
                 packed = PackedConv2d(conv)
                 torch.testing.assert_close(packed(xc), conv(x), rtol=1e-4, atol=1e-4)
-                impls.append(("channels-last, packed (model's)", packed, xc))
+                impls.append(("channels-last, packed", packed, xc))
             ks = "x".join(map(str, k)) if isinstance(k, tuple) else f"{k}x{k}"
             for impl, fn, inp in impls:
                 rows.append({"case": f"conv {cin}->{cout} {ks}/{stride} at {ih}x{iw}", "impl": impl,
@@ -202,8 +202,8 @@ def layout_cases(config, h, w, min_run_time):
         pair_cl = pair.contiguous(memory_format=CL)
         fnet_packed = pack_convolutions(model.fnet)  # an unpacked copy where packing_available() is False
         fnet_runs = (("batch of 2", lambda: model.fnet(pair_cl).contiguous()),
-                     ("image by image", lambda: _run_channels_last(model.fnet, pair)),
-                     ("image by image, packed (model's)", lambda: _run_channels_last(fnet_packed, pair)))
+                     ("image by image (the model's)", lambda: _run_channels_last(model.fnet, pair)),
+                     ("image by image, packed", lambda: _run_channels_last(fnet_packed, pair)))
         for _, fn in fnet_runs[1:]:
             torch.testing.assert_close(fn(), fnet_runs[0][1](), rtol=1e-4, atol=1e-4)
         for impl, fn in fnet_runs:
@@ -214,7 +214,7 @@ def layout_cases(config, h, w, min_run_time):
         folded_packed = pack_convolutions(folded)
         for enc in (folded, folded_packed):
             torch.testing.assert_close(enc(img1_cl), model.cnet(img1_cl), rtol=1e-4, atol=1e-4)
-        for impl, enc in (("batch norms", model.cnet), ("folded", folded), ("folded, packed (model's)", folded_packed)):
+        for impl, enc in (("batch norms", model.cnet), ("folded (the model's)", folded), ("folded, packed", folded_packed)):
             rows.append({"case": f"cnet eval, channels-last {h}x{w}", "impl": impl,
                          "fwd_ms": _ms(lambda: enc(img1_cl), min_run_time), "fwd_bwd_ms": None})
         x = torch.randn(1, hd, h8, w8, generator=torch.Generator().manual_seed(4))
@@ -274,7 +274,7 @@ def main(argv=None) -> int:
           f"{share['profiled_s']:.3f} s profiled, convolutions {share['convolution_s']:.3f} s "
           f"({100 * share['share']:.0f} %): a float32 speed-up that keeps these convolutions is at most "
           f"{share['bound']:.2f}x (the GRU rows above remove a third of the GRU's; the model's inference "
-          f"copies run the others with weights packed once, faster than these calls)")
+          f"copy runs the update block's with weights packed once, faster than these calls)")
     meta = common.metadata()
     meta["wall_s"] = time.perf_counter() - started
     out = Path(args.out) if args.out else common.ROOT / "benchmarks" / "results" / (

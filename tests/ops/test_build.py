@@ -71,7 +71,7 @@ def test_model_ops_benchmark_quick_runs(tmp_path):
     assert "channel_norm" in out and "fused kernel, channels-last mask" in out and "pure torch (training)" in out
     assert "at most" in out
     assert "InstanceNorm2d, channels-last" in out and "encoders (fnet x2 + cnet)" in out
-    assert "packed (model's)" in out
+    assert "channels-last, packed" in out and "image by image, packed" in out
     assert (tmp_path / "m.json").is_file()
 
 
