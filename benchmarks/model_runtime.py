@@ -23,7 +23,9 @@ Method:
     GRU, float32, contiguous); "reference" forces raft_msf.ops.reference_mode() only;
     "final" the kernel path with ``final_only=True`` (what ``raft_msf.inference.predict`` runs: the
     mask head and the upsampling for the last iteration only, RAFT's "upsampling only at the
-    end"; the release formulation upsamples every iteration, as the release does); "compiled" is
+    end"; the release formulation upsamples every iteration, as the release does); "release_final"
+    the release formulation with ``final_only=True`` (RAFT's timing convention for both sides:
+    ``final`` vs ``release_final`` is the like-for-like ratio of upsampling only at the end); "compiled" is
     the kernel path under ``torch.compile(model, fullgraph=True)`` (inductor,
     default options; opt-in, as its first call compiles for a minute or more: ``compile_s``
     is that call's time, and the peak RSS includes compilation; record_function labels vanish
@@ -109,13 +111,13 @@ def _case(args: Dict, queue) -> None:
     model = RAFTMSF.from_config(cfg).eval()
     h, w = args["size"]
     img1, img2, K = _inputs(h, w)
-    if args["path"] == "release":
+    if args["path"] in ("release", "release_final"):
         mode = release_formulation()
     else:
         mode = raft_msf.ops.reference_mode(args["path"] == "reference")
     run = torch.compile(model, fullgraph=True) if args["path"] == "compiled" else model
 
-    def call(module=run, final_only=args["path"] == "final"):
+    def call(module=run, final_only=args["path"] in ("final", "release_final")):
         with torch.no_grad() if args["path"] == "compiled" else torch.inference_mode():
             return module(img1, img2, K, iters=args["iters"], final_only=final_only)
 
@@ -209,12 +211,14 @@ def _interleaved_case(args: Dict, queue) -> None:
         models["compiled"] = torch.compile(model, fullgraph=True)
     h, w = args["size"]
     img1, img2, K = _inputs(h, w)
-    modes = {"release": release_formulation, "reference": lambda: raft_msf.ops.reference_mode(True)}
+    modes = {"release": release_formulation, "release_final": release_formulation,
+             "reference": lambda: raft_msf.ops.reference_mode(True)}
 
     def call(path):
         grad_mode = torch.no_grad() if path == "compiled" else torch.inference_mode()  # as the per-process mode
         with modes.get(path, contextlib.nullcontext)(), grad_mode:
-            return models.get(path, model)(img1, img2, K, iters=args["iters"], final_only=path == "final")
+            return models.get(path, model)(img1, img2, K, iters=args["iters"],
+                                           final_only=path in ("final", "release_final"))
 
     want = call("release").flow[-1]
     checks = {}
@@ -238,6 +242,8 @@ def _interleaved_case(args: Dict, queue) -> None:
             times[path].append(clock() - t0)
     ratios = {path: [round(r / t, 3) for r, t in zip(times["release"], times[path])]
               for path in args["paths"] if path != "release"}
+    if "final" in times and "release_final" in times:  # like for like: both upsample only at the end
+        ratios["final_vs_release_final"] = [round(r / t, 3) for r, t in zip(times["release_final"], times["final"])]
     queue.put({
         "size": [h, w], "iters": args["iters"], "interleaved_rounds": args["interleave"],
         "times_s": {p: [round(t, 4) for t in v] for p, v in times.items()},
@@ -314,7 +320,7 @@ def main(argv: List[str] = None) -> int:
     parser.add_argument("--cpu-time", action="store_true", help="time with process CPU time (needs --threads 1)")
     parser.add_argument("--config", default="raft_msf", help="model preset name or config file")
     parser.add_argument("--paths", nargs="+", default=["kernel", "bf16", "release"],
-                        choices=["kernel", "final", "bf16", "release", "reference", "compiled"])
+                        choices=["kernel", "final", "bf16", "release", "release_final", "reference", "compiled"])
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "model_runtime.json")
     args = parser.parse_args(argv)
     if args.quick:
@@ -352,6 +358,11 @@ def main(argv: List[str] = None) -> int:
                     per_round.setdefault((tuple(size), path), []).append(round(ratio, 3))
                     print(f"{size[0]}x{size[1]} {path} vs release formulation: {ratio:.2f}x"
                           + (f" (round {rnd + 1} of {args.rounds})" if args.rounds > 1 else ""), flush=True)
+            if "final" in by_path and "release_final" in by_path:  # like for like: upsampling only at the end
+                ratio = by_path["release_final"] / by_path["final"]
+                per_round.setdefault((tuple(size), "final_vs_release_final"), []).append(round(ratio, 3))
+                print(f"{size[0]}x{size[1]} final vs release formulation, both upsampling only at the end: {ratio:.2f}x"
+                      + (f" (round {rnd + 1} of {args.rounds})" if args.rounds > 1 else ""), flush=True)
     ratios = []
     for (size, path), values in per_round.items():
         ratios.append({"size": list(size), "path": path, "speedup_vs_release": round(statistics.median(values), 3),
@@ -375,6 +386,11 @@ def _main_interleaved(args, sizes) -> int:
         for path, speedup in r["speedup_vs_release"].items():
             ratios.append({"size": list(size), "path": path, "speedup_vs_release": speedup,
                            "per_round": r["ratio_per_round"][path]})
+            if path == "final_vs_release_final":
+                print(f"{size[0]}x{size[1]} final vs release formulation, both upsampling only at the end: "
+                      f"median {speedup:.2f}x over {args.interleave} interleaved rounds {r['ratio_per_round'][path]}  "
+                      f"(median {r['median_s']['final']:.3f} s vs {r['median_s']['release_final']:.3f} s)", flush=True)
+                continue
             print(f"{size[0]}x{size[1]} {path} vs release formulation: median {speedup:.2f}x over "
                   f"{args.interleave} interleaved rounds {r['ratio_per_round'][path]}  "
                   f"(median {r['median_s'][path]:.3f} s vs {r['median_s']['release']:.3f} s, {r['threads']} threads; "

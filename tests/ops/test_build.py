@@ -104,11 +104,14 @@ def test_model_runtime_benchmark_interleaved_rounds(tmp_path):
     """--interleave N: one process per size calls the paths in turn; a ratio per round, their median;
     each path checked against the release formulation first."""
     out = _run_benchmark("model_runtime.py", "--quick", "--threads", 1, "--interleave", 3, "--paths", "kernel", "final",
-                         "release", "--out", tmp_path / "i.json", timeout=900)
-    assert "over 3 interleaved rounds" in out
+                         "release", "release_final", "--out", tmp_path / "i.json", timeout=900)
+    assert "over 3 interleaved rounds" in out and "final vs release formulation, both upsampling only at the end" in out
     report = json.loads((tmp_path / "i.json").read_text())
     (result,) = report["results"]
     assert report["mode"] == "interleaved" and all(len(v) == 3 for v in result["times_s"].values())
+    like = [round(r / f, 3) for r, f in zip(result["times_s"]["release_final"], result["times_s"]["final"])]
+    assert result["ratio_per_round"]["final_vs_release_final"] == pytest.approx(like, abs=2e-3)
+    assert result["check_vs_release"]["release_final"]["flow_epe_vs_release_px"] == 0  # its last estimate, bit for bit
     for path in ("kernel", "final"):
         per_round = result["ratio_per_round"][path]
         assert min(per_round) <= result["speedup_vs_release"][path] <= max(per_round)
