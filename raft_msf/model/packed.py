@@ -17,7 +17,8 @@ keep the modules as they are.
 from __future__ import annotations
 
 import copy
-from typing import List
+import functools
+from typing import Any, List
 
 import torch
 import torch.nn.functional as F
@@ -26,11 +27,33 @@ from torch import Tensor, nn
 __all__ = ["PackedConv2d", "packing_available", "pack_convolutions"]
 
 
+def _ops() -> Any:
+    return torch.ops.mkldnn
+
+
+@functools.lru_cache(maxsize=None)
+def _packing_works() -> bool:
+    """One small packed convolution against ``F.conv2d``: the ops are private to torch, so a build
+    without them, or a version whose signatures differ, turns packing off instead of failing."""
+    ops = _ops()
+    if not (torch.backends.mkldnn.is_available() and hasattr(ops, "_reorder_convolution_weight")
+            and hasattr(ops, "_convolution_pointwise")):
+        return False
+    w = torch.linspace(-1.0, 1.0, 2 * 3 * 3 * 3).reshape(2, 3, 3, 3)
+    b = torch.tensor([0.5, -0.5])
+    x = torch.linspace(-1.0, 1.0, 3 * 5 * 6).reshape(1, 3, 5, 6)
+    try:
+        with torch.no_grad():
+            packed = ops._reorder_convolution_weight(w, [1, 1], [1, 1], [1, 1], 1)
+            got = ops._convolution_pointwise(x, packed, b, [1, 1], [1, 1], [1, 1], 1, "none", [], "")
+            return bool(torch.allclose(got, F.conv2d(x, w, b, padding=1), rtol=1e-4, atol=1e-5))
+    except (RuntimeError, TypeError, ValueError):
+        return False
+
+
 def packing_available() -> bool:
-    """True when this torch build has oneDNN enabled and the packing ops (not on every platform)."""
-    ops = torch.ops.mkldnn
-    return (torch.backends.mkldnn.is_available() and torch.backends.mkldnn.enabled
-            and hasattr(ops, "_reorder_convolution_weight") and hasattr(ops, "_convolution_pointwise"))
+    """True when oneDNN is enabled and this torch build's packing ops work (checked once)."""
+    return torch.backends.mkldnn.enabled and _packing_works()
 
 
 def _packable(conv: nn.Module) -> bool:
@@ -65,7 +88,7 @@ class PackedConv2d(nn.Module):
 
     def _pack(self) -> None:
         with torch.no_grad():
-            self.packed_weight = torch.ops.mkldnn._reorder_convolution_weight(
+            self.packed_weight = _ops()._reorder_convolution_weight(
                 self.weight, self._list(self.padding), self._list(self.stride), self._list(self.dilation), self.groups)
 
     # oneDNN tensors have no storage to copy or pickle: copies carry the dense weight and pack it again.
@@ -91,7 +114,7 @@ class PackedConv2d(nn.Module):
             # the packed weight serves float32 CPU oneDNN only
             return F.conv2d(x, self.weight.to(x), None if self.bias is None else self.bias.to(x),
                             self.stride, self.padding, self.dilation, self.groups)
-        return torch.ops.mkldnn._convolution_pointwise(
+        return _ops()._convolution_pointwise(
             x, self.packed_weight, self.bias, self._list(self.padding), self._list(self.stride),
             self._list(self.dilation), self.groups, "none", [], "")
 

@@ -99,9 +99,10 @@ def _run_channels_last(encoder, x: Tensor) -> Tensor:
 def _inference_copy(module: nn.Module) -> nn.Module:
     """The float32 CPU inference copy of a stage: an encoder with its batch norms folded, the 1/8
     resolution stages (disparity-init head, update block) with every convolution's weight packed
-    for oneDNN (:mod:`.packed`). The encoders stay unpacked: packed, they measured no faster (fnet alone
-    0.94x, cnet 1.02x, a whole 256x832 call 1.00x; AMD EPYC, benchmarks/README.md). A stage with a sub-module left in training mode runs
-    as it is (its batch norms update their own statistics)."""
+    for oneDNN (:mod:`.packed`). The encoders stay unpacked: packed, they measured no faster
+    (fnet alone 0.94x, cnet 1.02x, a whole 256x832 call 1.00x; AMD EPYC, benchmarks/README.md).
+    A stage with a sub-module left in training mode runs as it is (its batch norms update their
+    own statistics)."""
     if any(m.training for m in module.modules()):
         return module
     if isinstance(module, BasicEncoder):

@@ -7,6 +7,7 @@ import pytest
 import torch
 from torch import nn
 
+from raft_msf.model import packed as packed_module
 from raft_msf.model.packed import PackedConv2d, pack_convolutions, packing_available
 from tests.model._builders import intrinsics, smooth_pair, tiny_model
 
@@ -109,6 +110,26 @@ def test_packed_conv_with_onednn_disabled_takes_the_dense_weight(monkeypatch):
         got = packed(x)
     assert len(calls) == 1
     torch.testing.assert_close(got, conv(x).detach(), rtol=1e-5, atol=1e-5)
+
+
+def test_packing_turns_off_when_the_private_ops_fail(monkeypatch):
+    class BrokenOps:  # e.g. a torch version whose private signature differs
+        def _reorder_convolution_weight(self, *args):
+            raise TypeError("unexpected arguments")
+
+        def _convolution_pointwise(self, *args):
+            raise TypeError("unexpected arguments")
+
+    monkeypatch.setattr(packed_module, "_ops", BrokenOps)
+    packed_module._packing_works.cache_clear()
+    try:
+        assert not packing_available()
+        net = nn.Sequential(nn.Conv2d(3, 8, 3, padding=1))
+        assert type(pack_convolutions(net)[0]) is nn.Conv2d
+    finally:
+        monkeypatch.undo()
+        packed_module._packing_works.cache_clear()
+    assert packing_available()
 
 
 def test_pack_convolutions_without_onednn_copies_as_is(monkeypatch):
