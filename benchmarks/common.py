@@ -10,7 +10,7 @@ import subprocess
 import tempfile
 import time
 from pathlib import Path
-from typing import Callable, Dict
+from typing import Callable, Dict, Optional, Tuple
 
 import torch
 import torch.utils.benchmark as tbench
@@ -71,6 +71,36 @@ def cpu_info() -> Dict[str, object]:
     }
 
 
+def cpu_jiffies() -> Optional[Tuple[int, int]]:
+    """(steal, total) CPU time of the whole machine so far, in jiffies, from /proc/stat; None off Linux.
+
+    Steal is the time a virtual machine's CPUs were ready but the hypervisor ran something else:
+    the noise of a shared host that a benchmark's own clocks cannot see.
+    """
+    try:
+        with open("/proc/stat") as f:
+            fields = f.readline().split()
+        # user nice system idle iowait irq softirq steal (guest time is inside user)
+        values = [int(v) for v in fields[1:9]]
+    except (OSError, ValueError):
+        return None
+    if not fields or fields[0] != "cpu" or len(values) < 8:
+        return None
+    return values[7], sum(values)
+
+
+#: The machine's CPU time when this module was imported: the start of a benchmark run.
+_START_JIFFIES = cpu_jiffies()
+
+
+def steal_share_since_start() -> Optional[float]:
+    """Share of the machine's CPU time stolen by the hypervisor since this module was imported, or None."""
+    now = cpu_jiffies()
+    if now is None or _START_JIFFIES is None or now[1] <= _START_JIFFIES[1]:
+        return None
+    return round((now[0] - _START_JIFFIES[0]) / (now[1] - _START_JIFFIES[1]), 4)
+
+
 def metadata() -> Dict[str, object]:
     try:
         commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
@@ -84,6 +114,7 @@ def metadata() -> Dict[str, object]:
         "num_threads": torch.get_num_threads(),
         "cpu_count": os.cpu_count(),
         "load_average": os.getloadavg(),
+        "cpu_steal_share": steal_share_since_start(),
         "python": platform.python_version(),
         "machine": platform.machine(),
         "clock": clock_name(),

@@ -300,7 +300,7 @@ def _metadata() -> Dict:
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "git_commit": commit, "git_dirty": dirty, "torch": torch.__version__, "python": platform.python_version(),
         "cpu": cpu, "cpu_count": os.cpu_count(), "torch_threads": torch.get_num_threads(),
-        "load_average": os.getloadavg(), **common.cpu_info(),
+        "load_average": os.getloadavg(), "cpu_steal_share": common.steal_share_since_start(), **common.cpu_info(),
         "registered_ops": ops,
     }
 
@@ -323,6 +323,8 @@ def main(argv: List[str] = None) -> int:
                         choices=["kernel", "final", "bf16", "release", "release_final", "reference", "compiled"])
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "model_runtime.json")
     args = parser.parse_args(argv)
+    import common  # noqa: F401  (its import marks the run's start for the steal share in the metadata)
+
     if args.quick:
         args.sizes, args.runs, args.iters = ["128x256"], 1, 2
     if args.cpu_time and args.threads != 1:

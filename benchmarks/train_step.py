@@ -162,6 +162,7 @@ def main(argv=None) -> int:
         **common.cpu_info(),
         "load_average_before": load_before,
         "load_average_after": os.getloadavg(),
+        "cpu_steal_share": common.steal_share_since_start(),
         "wall_s": time.perf_counter() - started,
         "quick": bool(args.quick),
         "model_config": str(path.name),

@@ -72,7 +72,8 @@ def test_model_ops_benchmark_quick_runs(tmp_path):
     assert "at most" in out
     assert "InstanceNorm2d, channels-last" in out and "encoders (fnet x2 + cnet)" in out
     assert "channels-last, packed" in out and "image by image, packed" in out
-    assert (tmp_path / "m.json").is_file()
+    steal = json.loads((tmp_path / "m.json").read_text())["meta"]["cpu_steal_share"]
+    assert steal is None or 0.0 <= steal <= 1.0  # None off Linux
 
 
 @pytest.mark.slow
@@ -109,6 +110,8 @@ def test_model_runtime_benchmark_interleaved_rounds(tmp_path):
     report = json.loads((tmp_path / "i.json").read_text())
     (result,) = report["results"]
     assert report["mode"] == "interleaved" and all(len(v) == 3 for v in result["times_s"].values())
+    steal = report["metadata"]["cpu_steal_share"]
+    assert steal is None or 0.0 <= steal <= 1.0
     like = [round(r / f, 3) for r, f in zip(result["times_s"]["release_final"], result["times_s"]["final"])]
     assert result["ratio_per_round"]["final_vs_release_final"] == pytest.approx(like, abs=2e-3)
     assert result["check_vs_release"]["release_final"]["flow_epe_vs_release_px"] == 0  # its last estimate, bit for bit
@@ -155,3 +158,25 @@ def test_wheel_metadata_pins_the_torch_the_kernels_were_built_against():
     assert pins == [f"torch=={torch.__version__}"]
     if stamp.is_file():
         assert stamp.read_text().strip() == torch.__version__
+
+
+def test_benchmark_steal_share_reads_proc_stat(monkeypatch, tmp_path):
+    """benchmarks/common.py: the steal share is the steal column's growth over the total's since the start."""
+    root = Path(raft_msf.__file__).resolve().parents[1]
+    monkeypatch.syspath_prepend(str(root / "benchmarks"))
+    import common
+
+    stat = tmp_path / "stat"
+    real_open = open
+
+    def fake_open(path, *args, **kwargs):
+        return real_open(stat if path == "/proc/stat" else path, *args, **kwargs)
+
+    monkeypatch.setattr("builtins.open", fake_open)
+    stat.write_text("cpu  100 0 50 800 10 0 5 35 0 0\ncpu0 1 2 3\n")
+    assert common.cpu_jiffies() == (35, 1000)
+    monkeypatch.setattr(common, "_START_JIFFIES", (35, 1000))
+    stat.write_text("cpu  190 0 60 900 10 0 5 85 0 0\n")  # 250 more jiffies, 50 of them stolen
+    assert common.steal_share_since_start() == 0.2
+    stat.write_text("intr 1 2 3\n")
+    assert common.cpu_jiffies() is None and common.steal_share_since_start() is None
