@@ -9,8 +9,8 @@ tolerance (reassociation). Outputs come back channels-last, oneDNN's layout.
 :func:`pack_convolutions` makes the packed copy of a module (the original is not touched).
 :class:`~raft_msf.model.RAFTMSF` packs its 1/8-resolution stages (disparity-init head, update
 block) for float32 CPU inference, where the update block's many small convolutions pay ATen's
-per-call reorder most (the 7x7 ones over 1-3 state channels: 0.9-1.2 -> 0.5-0.6 ms each, AMD
-EPYC, 2 threads; benchmarks/README.md). Training, autograd, other devices and ``torch.compile``
+per-call reorder most (the 7x7 ones over 1 and 3 state channels: 0.93 -> 0.61 and 1.20 -> 0.48 ms,
+AMD EPYC, 2 threads, a development script; benchmarks/README.md). Training, autograd, other devices and ``torch.compile``
 keep the modules as they are.
 """
 
@@ -65,7 +65,9 @@ class PackedConv2d(nn.Module):
     """Inference-only copy of a float32 CPU :class:`torch.nn.Conv2d` with its weight packed for oneDNN.
 
     ``weight`` and ``bias`` stay as the original's (dense; e.g. the GRU reads its convolutions'
-    weights), ``packed_weight`` is the reordered copy the forward uses. No autograd.
+    weights), ``packed_weight`` is the reordered copy the forward uses, made at construction and
+    again by ``load_state_dict`` (an in-place change of ``weight`` is not seen: build a new
+    copy, as :class:`~raft_msf.model.derived.DerivedCopy` does). No autograd.
 
     Args:
         conv: a float32 CPU ``nn.Conv2d`` with zero padding given as numbers.
@@ -90,6 +92,10 @@ class PackedConv2d(nn.Module):
         with torch.no_grad():
             self.packed_weight = _ops()._reorder_convolution_weight(
                 self.weight, self._list(self.padding), self._list(self.stride), self._list(self.dilation), self.groups)
+
+    def _load_from_state_dict(self, *args, **kwargs) -> None:
+        super()._load_from_state_dict(*args, **kwargs)
+        self._pack()  # the packed copy follows the loaded weight
 
     # oneDNN tensors have no storage to copy or pickle: copies carry the dense weight and pack it again.
     def __getstate__(self):

@@ -48,6 +48,16 @@ def test_packed_conv_keeps_the_dense_weights():
     assert packed.padding == conv.padding and packed.stride == conv.stride
 
 
+def test_packed_conv_load_state_dict_repacks():
+    torch.manual_seed(0)
+    packed = PackedConv2d(nn.Conv2d(4, 6, 3, padding=1))
+    other = nn.Conv2d(4, 6, 3, padding=1)
+    packed.load_state_dict(other.state_dict())
+    x = torch.randn(1, 4, 9, 9)
+    with torch.no_grad():
+        torch.testing.assert_close(packed(x), other(x), rtol=1e-5, atol=1e-5)
+
+
 def test_packed_conv_other_dtype_takes_the_dense_weight():
     conv = nn.Conv2d(4, 6, 3, padding=1).double()
     packed = PackedConv2d(nn.Conv2d(4, 6, 3, padding=1))
