@@ -242,8 +242,10 @@ def _interleaved_case(args: Dict, queue) -> None:
             times[path].append(clock() - t0)
     ratios = {path: [round(r / t, 3) for r, t in zip(times["release"], times[path])]
               for path in args["paths"] if path != "release"}
-    if "final" in times and "release_final" in times:  # like for like: both upsample only at the end
-        ratios["final_vs_release_final"] = [round(r / t, 3) for r, t in zip(times["release_final"], times["final"])]
+    like_for_like = None  # final vs release_final: both upsample only at the end
+    if "final" in times and "release_final" in times:
+        per_round = [round(r / t, 3) for r, t in zip(times["release_final"], times["final"])]
+        like_for_like = {"ratio_per_round": per_round, "speedup": round(statistics.median(per_round), 3)}
     queue.put({
         "size": [h, w], "iters": args["iters"], "interleaved_rounds": args["interleave"],
         "times_s": {p: [round(t, 4) for t in v] for p, v in times.items()},
@@ -252,6 +254,7 @@ def _interleaved_case(args: Dict, queue) -> None:
         "speedup_vs_release": {p: round(statistics.median(v), 3) for p, v in ratios.items()},
         "threads": torch.get_num_threads(), "clock": "process_cpu" if args["cpu_time"] else "wall",
         "check_vs_release": checks, "compile_and_first_call_s": compile_s,
+        "final_vs_release_final": like_for_like,
     })
 
 
@@ -340,6 +343,7 @@ def main(argv: List[str] = None) -> int:
         return _main_interleaved(args, sizes)
     results = []
     per_round = {}  # (size, path) -> the ratio to release of each round
+    like_for_like = {}  # size -> final vs release_final of each round
     for rnd in range(args.rounds):
         for size in sizes:
             for path in args.paths:
@@ -362,7 +366,7 @@ def main(argv: List[str] = None) -> int:
                           + (f" (round {rnd + 1} of {args.rounds})" if args.rounds > 1 else ""), flush=True)
             if "final" in by_path and "release_final" in by_path:  # like for like: upsampling only at the end
                 ratio = by_path["release_final"] / by_path["final"]
-                per_round.setdefault((tuple(size), "final_vs_release_final"), []).append(round(ratio, 3))
+                like_for_like.setdefault(tuple(size), []).append(round(ratio, 3))
                 print(f"{size[0]}x{size[1]} final vs release formulation, both upsampling only at the end: {ratio:.2f}x"
                       + (f" (round {rnd + 1} of {args.rounds})" if args.rounds > 1 else ""), flush=True)
     ratios = []
@@ -372,6 +376,9 @@ def main(argv: List[str] = None) -> int:
         if args.rounds > 1:
             print(f"{size[0]}x{size[1]} {path} vs release formulation: median {statistics.median(values):.2f}x "
                   f"over {len(values)} rounds {values}", flush=True)
+    for size, values in like_for_like.items():
+        ratios.append({"size": list(size), "path": "final", "baseline": "release_final",
+                       "speedup": round(statistics.median(values), 3), "per_round": values})
     report = {"benchmark": "model_runtime", "config": args.config, "quick": args.quick, "metadata": _metadata(),
               "results": results, "ratios": ratios}
     _write_report(args.out, report)
@@ -388,17 +395,19 @@ def _main_interleaved(args, sizes) -> int:
         for path, speedup in r["speedup_vs_release"].items():
             ratios.append({"size": list(size), "path": path, "speedup_vs_release": speedup,
                            "per_round": r["ratio_per_round"][path]})
-            if path == "final_vs_release_final":
-                print(f"{size[0]}x{size[1]} final vs release formulation, both upsampling only at the end: "
-                      f"median {speedup:.2f}x over {args.interleave} interleaved rounds {r['ratio_per_round'][path]}  "
-                      f"(median {r['median_s']['final']:.3f} s vs {r['median_s']['release_final']:.3f} s)", flush=True)
-                continue
             print(f"{size[0]}x{size[1]} {path} vs release formulation: median {speedup:.2f}x over "
                   f"{args.interleave} interleaved rounds {r['ratio_per_round'][path]}  "
                   f"(median {r['median_s'][path]:.3f} s vs {r['median_s']['release']:.3f} s, {r['threads']} threads; "
                   f"check {r['check_vs_release'][path]})"
                   + (f"; compilation and first call {r['compile_and_first_call_s']} s" if path == "compiled" else ""),
                   flush=True)
+        like = r["final_vs_release_final"]
+        if like:
+            ratios.append({"size": list(size), "path": "final", "baseline": "release_final",
+                           "speedup": like["speedup"], "per_round": like["ratio_per_round"]})
+            print(f"{size[0]}x{size[1]} final vs release formulation, both upsampling only at the end: "
+                  f"median {like['speedup']:.2f}x over {args.interleave} interleaved rounds {like['ratio_per_round']}  "
+                  f"(median {r['median_s']['final']:.3f} s vs {r['median_s']['release_final']:.3f} s)", flush=True)
     report = {"benchmark": "model_runtime", "mode": "interleaved", "config": args.config, "quick": args.quick,
               "metadata": _metadata(), "results": results, "ratios": ratios}
     _write_report(args.out, report)

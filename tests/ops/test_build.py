@@ -113,7 +113,10 @@ def test_model_runtime_benchmark_interleaved_rounds(tmp_path):
     steal = report["metadata"]["cpu_steal_share"]
     assert steal is None or 0.0 <= steal <= 1.0
     like = [round(r / f, 3) for r, f in zip(result["times_s"]["release_final"], result["times_s"]["final"])]
-    assert result["ratio_per_round"]["final_vs_release_final"] == pytest.approx(like, abs=2e-3)
+    assert result["final_vs_release_final"]["ratio_per_round"] == pytest.approx(like, abs=2e-3)
+    assert "final_vs_release_final" not in result["speedup_vs_release"]  # a ratio to release_final, kept apart
+    (entry,) = [r for r in report["ratios"] if r.get("baseline") == "release_final"]
+    assert entry["path"] == "final" and entry["speedup"] == result["final_vs_release_final"]["speedup"]
     assert result["check_vs_release"]["release_final"]["flow_epe_vs_release_px"] == 0  # its last estimate, bit for bit
     for path in ("kernel", "final"):
         per_round = result["ratio_per_round"][path]
