@@ -1,4 +1,4 @@
-"""The float32 CPU inference path runs the encoders and the mask head channels-last (RAFTMSF._channels_last)."""
+"""The float32 CPU inference path runs the encoders and the update block's heads channels-last (RAFTMSF._channels_last)."""
 
 from unittest import mock
 
