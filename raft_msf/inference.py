@@ -16,6 +16,7 @@ from torch import Tensor
 
 from .geometry import MAX_DEPTH_M, MIN_DEPTH_M, disp_to_depth, flip_intrinsics, scale_intrinsics
 from .model import RAFTMSF
+from .model.frozen import as_inference_model
 from .ops import project_scene_flow
 
 __all__ = ["Prediction", "predict", "flip_postprocess", "flip_ramp_masks", "flip_back"]
@@ -152,8 +153,10 @@ def predict(
     """Depth, scene flow and optical flow from image1 to image2.
 
     Args:
-        model: a RAFTMSF, or ``torch.compile(model)`` of one (faster after its first call per
-            input size); run in eval mode under torch.inference_mode (its mode is restored).
+        model: a RAFTMSF (run as its frozen snapshot, :func:`raft_msf.model.optimize`, made for
+            this call in eval mode; its mode is restored), an :class:`~raft_msf.model.InferenceModel`
+            (pass ``optimize(model)`` to reuse one snapshot over many calls), or ``torch.compile(model)``
+            of a RAFTMSF (faster after its first call per input size); run under torch.inference_mode.
         image1, image2: uint8 H x W x 3 RGB arrays (cv2.imread gives BGR: convert first), or float
             tensors (3, H, W) / (B, 3, H, W) in [0, 1]; both the same size.
         K: 3x3 (or (B, 3, 3)) intrinsics of the ORIGINAL image size.
@@ -196,6 +199,7 @@ def predict(
     was_training = model.training
     model.eval()
     try:
+        net = as_inference_model(model)
         with torch.inference_mode():
             x1n = _resize(x1.to(device), net_size)
             x2n = _resize(x2.to(device), net_size)
@@ -203,13 +207,13 @@ def predict(
             if flip_postprocess:
                 # Plain and flipped pairs in one batch (eval mode: no batch statistics are shared).
                 K_flip = flip_intrinsics(K_net, net_size[1])
-                out = model(torch.cat([x1n, torch.flip(x1n, dims=[3])]), torch.cat([x2n, torch.flip(x2n, dims=[3])]),
-                            torch.cat([K_net, K_flip]), iters=iters, final_only=True)
+                out = net(torch.cat([x1n, torch.flip(x1n, dims=[3])]), torch.cat([x2n, torch.flip(x2n, dims=[3])]),
+                          torch.cat([K_net, K_flip]), iters=iters, final_only=True)
                 disp_r, sf_r = flip_back(out.disp[-1][b:], out.sf[-1][b:])
                 disp = _blend_flipped(out.disp[-1][:b], disp_r)
                 sf = _blend_flipped(out.sf[-1][:b], sf_r)
             else:
-                out = model(x1n, x2n, K_net, iters=iters, final_only=True)
+                out = net(x1n, x2n, K_net, iters=iters, final_only=True)
                 disp, sf = out.disp[-1], out.sf[-1]
             disp = _resize(disp.float(), (height, width)).cpu()
             sf = _resize(sf.float(), (height, width)).cpu() * (baseline / model_baseline)

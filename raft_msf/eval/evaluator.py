@@ -52,6 +52,7 @@ from ..inference import flip_back
 from ..inference import flip_postprocess as blend_flipped
 from ..io_utils import atomic_write_text
 from ..model import RAFTMSF
+from ..model.frozen import as_inference_model
 from .error_maps import disparity_error_image, flow_error_image, save_error_image, scene_flow_error_image
 from .metrics import (
     DEPTH_METRIC_NAMES,
@@ -446,10 +447,11 @@ def evaluate_kitti2015(
         model.to(device).eval()
     start = time.perf_counter()
     try:
+        net = as_inference_model(model)  # a fresh snapshot of the model as it is now
         metrics, _, maps = _score_loop(
             dataset,
             lambda s: predict_kitti_outputs(
-                model, s, size=size, iters=iters, flip_postprocess=flip_postprocess,
+                net, s, size=size, iters=iters, flip_postprocess=flip_postprocess,
                 bidirectional=bidirectional, device=device, baseline=baseline,
             ),
             title="KITTI 2015",
@@ -725,6 +727,7 @@ def evaluate_eigen(
     rows: List[Dict[str, Any]] = []
     start = time.perf_counter()
     try:
+        net = as_inference_model(model)  # a fresh snapshot of the model as it is now
         for rel in _progress(entries, len(entries), "Eigen", progress):
             p1 = _find_image(root / rel)
             if p1 is None:
@@ -741,7 +744,7 @@ def evaluate_eigen(
             h, w = img1.shape[-2:]
             gt_depth = _eigen_gt(root, rel, (h, w), gt)
             disp, _ = predict_scene_flow(
-                model, img1, img2, K, size=size, iters=iters, flip_postprocess=flip_postprocess, bidirectional=False
+                net, img1, img2, K, size=size, iters=iters, flip_postprocess=flip_postprocess, bidirectional=False
             )
             gh, gw = gt_depth.shape
             if (gh, gw) != (h, w):

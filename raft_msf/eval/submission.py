@@ -25,6 +25,7 @@ from torch import nn
 
 from ..geometry import KITTI_BASELINE_M
 from ..io_utils import atomic_path
+from ..model.frozen import as_inference_model
 from .evaluator import EVAL_SIZE, _progress, predict_kitti_outputs
 
 __all__ = ["SUBMISSION_FOLDERS", "expected_submission_files", "check_submission", "write_submission", "zip_submission"]
@@ -108,10 +109,11 @@ def write_submission(
     if isinstance(model, nn.Module):
         model.to(device).eval()
     try:
+        net = as_inference_model(model)  # a fresh snapshot of the model as it is now
         for i in _progress(range(len(dataset)), len(dataset), "submission", progress):
             sample = dataset[i]
             pred = predict_kitti_outputs(
-                model, sample, size=size, iters=iters, flip_postprocess=flip_postprocess,
+                net, sample, size=size, iters=iters, flip_postprocess=flip_postprocess,
                 bidirectional=bidirectional, device=device, baseline=baseline,
             )
             ones = np.ones((sample.height, sample.width), dtype=bool)

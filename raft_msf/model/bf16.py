@@ -1,12 +1,11 @@
-"""Optional bfloat16 inference on CPUs with native bf16 matrix units (AMX-BF16 or AVX512-BF16).
+"""bfloat16 inference stages for CPUs with native bf16 matrix units (AMX-BF16 or AVX512-BF16).
 
-With ``mixed_precision=True``, an eval-mode model called without autograd (``torch.no_grad`` /
-``torch.inference_mode``) on such a CPU runs its encoders, disparity-init head and update
-block as bfloat16 channels-last copies (oneDNN's AMX / AVX512-BF16 convolutions), built once
-and rebuilt whenever a parameter or buffer of the original changes (by storage or version).
-Inputs are converted on entry and outputs returned as contiguous float32, so correlation,
-geometry and upsampling stay float32 as with autocast. Elsewhere ``mixed_precision`` keeps
-autocast. The accuracy of this path against float32 is measured in benchmarks/README.md.
+:func:`raft_msf.model.optimize` with bfloat16 (its default for a ``mixed_precision`` model on
+such a CPU) runs the snapshot's encoders, disparity-init head and update block as
+:class:`Bf16Stage` copies: bfloat16 channels-last (oneDNN's AMX / AVX512-BF16 convolutions),
+inputs converted on entry and outputs returned as contiguous float32, so correlation, geometry
+and upsampling stay float32 as with autocast. The accuracy of this path against float32 is
+measured in benchmarks/README.md.
 """
 
 from __future__ import annotations
@@ -18,9 +17,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from .derived import DerivedCopy
-
-__all__ = ["cpu_has_native_bf16", "Bf16Runner"]
+__all__ = ["cpu_has_native_bf16", "Bf16Stage"]
 
 #: /proc/cpuinfo flags of native bf16 matrix arithmetic.
 NATIVE_BF16_FLAGS = ("amx_bf16", "avx512_bf16")
@@ -70,27 +67,25 @@ def _to_float(value: Any) -> Any:
     return _map_tuples(_leaf_to_float, value)
 
 
-def _bf16_channels_last_copy(module: nn.Module) -> nn.Module:
-    return copy.deepcopy(module).to(torch.bfloat16, memory_format=torch.channels_last)
+class Bf16Stage(nn.Module):
+    """A bfloat16 channels-last copy of ``module`` called on float32 inputs; float32 contiguous outputs.
 
+    The copy is made once, at construction (the original is not touched and not followed).
 
-class Bf16Runner:
-    """Calls a bfloat16 channels-last copy of ``module`` on float32 inputs; returns float32 contiguous outputs."""
+    Args:
+        module: the stage to convert (an encoder, the disparity-init head, the update block).
+    """
 
     def __init__(self, module: nn.Module):
-        self.module = module
-        self._copy = DerivedCopy(module, _bf16_channels_last_copy)
+        super().__init__()
+        self.module = copy.deepcopy(module).to(torch.bfloat16, memory_format=torch.channels_last)
 
-    def copy(self) -> nn.Module:
-        """The bf16 channels-last copy, rebuilt if the original changed since the last call."""
-        return self._copy.get()
-
-    def __call__(self, *args: Any) -> Any:
+    def forward(self, *args: Any) -> Any:
         return self.call("forward", *args)
 
     def call(self, method: str, *args: Any, float_outputs: bool = True) -> Any:
         """``method`` of the bf16 copy on bf16 copies of args (tensors, also inside tuples); float32
         results, or with ``float_outputs=False`` the copy's own bf16 channels-last results (constants
         that later calls take as they are, without a conversion per call)."""
-        out = getattr(self.copy(), method)(*(_to_bf16(a) for a in args))
+        out = getattr(self.module, method)(*(_to_bf16(a) for a in args))
         return _to_float(out) if float_outputs else out

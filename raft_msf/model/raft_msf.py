@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import functools
 from dataclasses import dataclass
 from typing import Any, ContextManager, List, Optional, Sequence, Tuple
 
@@ -28,11 +27,8 @@ from torch.profiler import record_function
 from ..geometry import KITTI_BASELINE_M, MAX_DISP_FRACTION, check_intrinsics, scale_intrinsics
 from ..ops import AlternateCorrBlock, CorrBlock, project_scene_flow
 from ..ops.reference import convex_upsample as reference_convex_upsample
-from .bf16 import Bf16Runner, cpu_has_native_bf16
 from .config import DispInit, MaskInit, RAFTMSFConfig
-from .derived import DerivedCopy
-from .encoder import BasicEncoder, fold_batch_norms
-from .packed import pack_convolutions
+from .encoder import BasicEncoder
 from .update import UpdateBlock
 from .upsample import UpsamplePadding, convex_upsample
 
@@ -83,37 +79,16 @@ class _DispInitHead(nn.Module):
         return self.layers(fmap1)
 
 
-def _run_channels_last(encoder, x: Tensor) -> Tensor:
-    """encoder(x) image by image, each channels-last (and so every layer); the result contiguous again.
-
-    Image by image because the full-resolution layers of a batch outgrow the cache: the
-    64-channel 1/2-resolution maps of two 256x832 images take 27 MiB each, one image's half
-    that, and fnet on a pair ran 1.06-1.27x faster per image (AMD EPYC, 32 MiB L3, 2 threads;
-    benchmarks/model_ops.py, benchmarks/README.md). The result is the same: in eval mode every
-    norm of the encoders is per image (instance norm, or batch norm with its running statistics).
-    """
-    parts = [encoder(image.contiguous(memory_format=torch.channels_last)).contiguous() for image in x.split(1)]
-    return parts[0] if len(parts) == 1 else torch.cat(parts, dim=0)
-
-
-def _inference_copy(module: nn.Module) -> nn.Module:
-    """The float32 CPU inference copy of a stage: an encoder with its batch norms folded, the 1/8
-    resolution stages (disparity-init head, update block) with every convolution's weight packed
-    for oneDNN (:mod:`.packed`). The encoders stay unpacked: packed, they measured no faster
-    (fnet alone 0.94x, cnet 1.02x, a whole 256x832 call 1.00x; AMD EPYC, benchmarks/README.md).
-    A stage with a sub-module left in training mode runs as it is (its batch norms update their
-    own statistics)."""
-    if any(m.training for m in module.modules()):
-        return module
-    if isinstance(module, BasicEncoder):
-        return fold_batch_norms(module)
-    return pack_convolutions(module)
-
-
 class RAFTMSF(nn.Module):
     """RAFT-MSF scene-flow network. Arguments: see :class:`RAFTMSFConfig` (same names, same defaults).
 
-    Defaults build the released architecture without its unused sf_head: 5,743,871 parameters.
+    Defaults build the project's recommended model (model_raft_msf.yaml): the released architecture
+    without its unused sf_head, 5,743,871 parameters, with the switches of the README's "Release
+    setting vs recommended recipe" table; the authors' exact model is ``load_config("release")``.
+
+    A plain module: every call runs its own sub-modules on their current parameters. For fast
+    inference take a frozen snapshot, :func:`raft_msf.model.optimize` (``predict``, ``raft-msf
+    infer``, ``eval`` and ``submit`` do).
 
     Example:
         >>> model = RAFTMSF(iters=2)
@@ -182,56 +157,22 @@ class RAFTMSF(nn.Module):
         return self.config.iters
 
     # ---- helpers -----------------------------------------------------------------------------
-    def _native_bf16(self, like: Tensor) -> bool:
-        """The bf16 inference path of :mod:`raft_msf.model.bf16` applies to this call."""
-        return (self.config.mixed_precision and like.device.type == "cpu" and not self.training
-                and not torch.is_grad_enabled() and cpu_has_native_bf16())
+    def _stage(self, name: str, method: str = "forward", float_outputs: bool = True):
+        """The sub-module ``name`` (fnet, cnet, disp_init_head, update_block), or its ``method``, as a call.
 
-    def _stage(self, name: str, like: Tensor, method: str = "forward", float_outputs: bool = True):
-        """The sub-module ``name`` (fnet, cnet, disp_init_head, update_block), or its ``method``, as this call runs it.
-
-        On the bf16 path ``float_outputs=False`` keeps the results bfloat16 (for values only the
-        same bf16 stage takes again); elsewhere it changes nothing.
+        The plain model calls its own modules; :class:`~raft_msf.model.frozen.InferenceModel`
+        overrides this with its snapshot's layouts and precision (``float_outputs=False`` keeps a
+        bf16 stage's results bf16 there; here it changes nothing).
         """
         module = getattr(self, name)
-        if not self._native_bf16(like):
-            channels_last = self._channels_last(like)
-            if channels_last and not torch.compiler.is_compiling():  # the copy's cache key is not traceable
-                copies = self.__dict__.setdefault("_inference_copies", {})
-                if name not in copies or copies[name].module is not module:
-                    copies[name] = DerivedCopy(module, _inference_copy)
-                module = copies[name].get()
-            call = module if method == "forward" else getattr(module, method)
-            if name in ("fnet", "cnet") and channels_last:
-                return functools.partial(_run_channels_last, call)
-            return call
-        runners = self.__dict__.setdefault("_bf16_runners", {})
-        if name not in runners or runners[name].module is not module:
-            runners[name] = Bf16Runner(module)
-        if method == "forward" and float_outputs:
-            return runners[name]
-        return functools.partial(runners[name].call, method, float_outputs=float_outputs)
+        return module if method == "forward" else getattr(module, method)
 
-    def _channels_last(self, like: Tensor) -> bool:
-        """The encoders run channels-last in this call: float32 CPU inference (no autograd, no autocast, not the bf16 path).
-
-        They also run image by image (:func:`_run_channels_last`), and every stage runs as an
-        inference copy (:func:`_inference_copy`, rebuilt whenever the weights change): the context
-        encoder's batch norms folded into its convolutions
-        (:func:`~raft_msf.model.encoder.fold_batch_norms`), the 1/8-resolution stages' convolution
-        weights packed for oneDNN (:func:`~raft_msf.model.packed.pack_convolutions`). The update block's
-        heads (the mask head's too) run on a channels-last hidden state (:meth:`UpdateBlock.forward`).
-
-        oneDNN's channels-last convolutions are faster on CPUs for these layers (1.1-1.5x per
-        layer, encoders 1.35x at 256x832, AMD EPYC; benchmarks/model_ops.py), and the encoders'
-        norms keep the format (InstanceNorm2d; batch norm has a channels-last kernel). Results
-        equal the contiguous run's within float tolerance; training keeps the contiguous layout.
-        """
-        return (like.device.type == "cpu" and not self.training and not torch.is_grad_enabled()
-                and not self.config.mixed_precision)
+    def _heads_channels_last(self) -> bool:
+        """The update block runs its heads on a channels-last hidden state (:meth:`UpdateBlock.forward`)."""
+        return False
 
     def _autocast(self, like: Tensor) -> ContextManager[Any]:
-        if not self.config.mixed_precision or self._native_bf16(like):
+        if not self.config.mixed_precision:
             return contextlib.nullcontext()
         dtype = torch.bfloat16 if like.device.type == "cpu" else torch.float16
         return torch.autocast(device_type=like.device.type, dtype=dtype)
@@ -287,8 +228,8 @@ class RAFTMSF(nn.Module):
         self._check_inputs(img1, img2, K)
         b = img1.shape[0]
         with record_function("raft_msf.encoders"), self._autocast(img1):
-            fmaps = self._stage("fnet", img1)(torch.cat([img1, img2], dim=0))
-            ctx = self._stage("cnet", img1)(img1)
+            fmaps = self._stage("fnet")(torch.cat([img1, img2], dim=0))
+            ctx = self._stage("cnet")(img1)
         fmap1, fmap2 = fmaps.float().split(b, dim=0)
         return self._estimate(fmap1, fmap2, ctx, K, img1.shape[-2:], iters, final_only)
 
@@ -311,8 +252,8 @@ class RAFTMSF(nn.Module):
         self._check_inputs(img1, img2, K2, "K2")
         b = img1.shape[0]
         with record_function("raft_msf.encoders"), self._autocast(img1):
-            fmaps = self._stage("fnet", img1)(torch.cat([img1, img2], dim=0))
-            ctx = self._stage("cnet", img1)(torch.cat([img1, img2], dim=0))
+            fmaps = self._stage("fnet")(torch.cat([img1, img2], dim=0))
+            ctx = self._stage("cnet")(torch.cat([img1, img2], dim=0))
         fmaps = fmaps.float()
         fmap1, fmap2 = fmaps.split(b, dim=0)
         out = self._estimate(fmaps, torch.cat([fmap2, fmap1], dim=0), ctx, torch.cat([K, K2], dim=0),
@@ -339,12 +280,12 @@ class RAFTMSF(nn.Module):
             net, inp = torch.split(ctx, [cfg.hidden_dim, cfg.context_dim], dim=1)
             net = torch.tanh(net)
             inp = torch.relu(inp)
-            disp_logit = self._stage("disp_init_head", fmap1)(fmap1).float()
+            disp_logit = self._stage("disp_init_head")(fmap1).float()
         with record_function("raft_msf.update"), self._autocast(fmap1):
             # the GRU's per-image constants; bf16 on the bf16 path, as the update block's copy takes them
-            context = self._stage("update_block", fmap1, "prepare", float_outputs=False)(inp)
+            context = self._stage("update_block", "prepare", float_outputs=False)(inp)
         sf = fmap1.new_zeros(b, 3, h8, w8)
-        channels_last = self._channels_last(fmap1)  # the heads' layout (UpdateBlock.forward)
+        channels_last = self._heads_channels_last()
 
         disps, sfs, flows = [], [], []
         for itr in range(iters):
@@ -362,7 +303,7 @@ class RAFTMSF(nn.Module):
                 corr = corr_fn(coords.detach())
             output = itr == iters - 1 or not final_only
             with record_function("raft_msf.update"), self._autocast(fmap1):
-                net, mask, delta_logit, delta_sf = self._stage("update_block", fmap1)(
+                net, mask, delta_logit, delta_sf = self._stage("update_block")(
                     net, context, corr, flow8.detach(), logit_in, sf, output, channels_last)
             base = disp_logit if (itr == 0 and cfg.disp_init_grad) else logit_in
             disp_logit = base + delta_logit.float()

@@ -1,4 +1,4 @@
-"""Convolutions with oneDNN-packed weights (raft_msf.model.packed) and the model's inference copies."""
+"""Convolutions with oneDNN-packed weights (raft_msf.model.packed); the snapshot that uses them: test_frozen.py."""
 
 import copy
 import io
@@ -9,7 +9,6 @@ from torch import nn
 
 from raft_msf.model import packed as packed_module
 from raft_msf.model.packed import PackedConv2d, pack_convolutions, packing_available
-from tests.model._builders import intrinsics, smooth_pair, tiny_model
 
 pytestmark = pytest.mark.skipif(not packing_available(), reason="this torch build has no oneDNN packing ops")
 
@@ -148,41 +147,3 @@ def test_pack_convolutions_without_onednn_copies_as_is(monkeypatch):
     assert not packing_available()
     packed = pack_convolutions(net)
     assert type(packed[0]) is nn.Conv2d and packed[0] is not net[0]
-
-
-def test_model_inference_runs_packed_copies_and_the_model_still_copies():
-    model = tiny_model().eval()
-    img1, img2 = smooth_pair(1, 32, 64)
-    K = intrinsics(1, 32, 64)
-    with torch.no_grad():
-        got = model(img1, img2, K)
-    copies = model._inference_copies
-    assert set(copies) == {"fnet", "cnet", "disp_init_head", "update_block"}
-    for name, derived in copies.items():  # the 1/8-resolution stages packed, the encoders not
-        packed = any(isinstance(m, PackedConv2d) for m in derived.get().modules())
-        assert packed == (name in ("disp_init_head", "update_block")), name
-    assert not any(isinstance(m, PackedConv2d) for m in model.modules())  # the originals stay
-    with torch.enable_grad():  # autograd: the modules themselves
-        want = model(img1, img2, K)
-    for a, b in zip(got.flow + got.disp + got.sf, want.flow + want.disp + want.sf):
-        torch.testing.assert_close(a, b, rtol=1e-3, atol=1e-3)
-    twin = copy.deepcopy(model)  # the cached copies are not copied (oneDNN tensors have no storage)
-    buf = io.BytesIO()
-    torch.save(model, buf)
-    with torch.no_grad():
-        again = twin(img1, img2, K)
-    torch.testing.assert_close(again.flow[-1], got.flow[-1])
-
-
-def test_model_inference_copy_follows_the_weights():
-    model = tiny_model().eval()
-    img1, img2 = smooth_pair(1, 32, 64)
-    K = intrinsics(1, 32, 64)
-    with torch.no_grad():
-        before = model(img1, img2, K).disp[-1]
-        model.update_block.disp_head[-1].bias.add_(0.5)  # must reach the packed update block
-        after = model(img1, img2, K).disp[-1]
-    with torch.enable_grad():
-        want = model(img1, img2, K).disp[-1]
-    assert not torch.allclose(after, before)
-    torch.testing.assert_close(after, want.detach(), rtol=1e-3, atol=1e-3)
