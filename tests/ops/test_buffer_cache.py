@@ -181,3 +181,19 @@ def test_invalid_cache_limit_is_a_clear_error(tmp_path, value):
     assert res.returncode != 0
     assert "RAFT_MSF_BUFFER_CACHE_MIB must be an integer in [0, 2^30] (MiB)" in res.stderr
     assert f"got '{value}'" in res.stderr
+
+
+def test_a_cached_output_resizes_like_an_at_empty_result():
+    """buffer_cache.h: the same result as at::empty, so resize_ works (it grows into a new allocation)."""
+    f1, f2 = _fmaps(16, 16)
+    level0 = ops.corr_pyramid(f1, f2, 1)[0]
+    assert level0.nbytes >= MIN_CACHED_BYTES
+    want = level0.clone()
+    ptr = level0.data_ptr()
+    level0.resize_(want.numel() // 2)  # shrinking keeps the block
+    assert level0.data_ptr() == ptr and torch.equal(level0, want.flatten()[: want.numel() // 2])
+    level0.resize_(want.numel() + 4096)  # growing moves the values into a new block
+    assert torch.equal(level0[: want.numel() // 2], want.flatten()[: want.numel() // 2])
+    assert ops.cached_bytes() >= want.nbytes  # the old block went back to the cache
+    level0.resize_(want.shape)
+    assert level0.shape == want.shape and level0.is_contiguous()

@@ -10,7 +10,7 @@
 // tensor dies and are handed to the next request of the same byte size, already mapped.
 //
 // Contract of empty_big: the same result as at::empty(sizes, options) (uninitialised, contiguous,
-// 64-byte aligned); CPU only. The cache keeps at most RAFT_MSF_BUFFER_CACHE_MIB MiB of idle
+// 64-byte aligned, a resizable storage: resize_ works as on an at::empty result); CPU only. The cache keeps at most RAFT_MSF_BUFFER_CACHE_MIB MiB of idle
 // blocks (read once; default kDefaultCacheMiB, 0 turns caching off); a block returned to a full
 // cache evicts the least recently returned blocks, and empty_buffer_cache() frees every idle
 // block. Thread-safe: a tensor may die on any thread.

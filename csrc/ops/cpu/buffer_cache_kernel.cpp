@@ -1,13 +1,16 @@
 // The big-buffer cache of buffer_cache.h, and its two private ops.
 #include "buffer_cache.h"
 
+#include <c10/core/CPUAllocator.h>
 #include <c10/core/impl/alloc_cpu.h>
 #include <torch/library.h>
 
+#include <algorithm>
 #include <cstdlib>
 #include <list>
 #include <mutex>
 #include <utility>
+#include <vector>
 
 namespace raft_msf {
 namespace corr {
@@ -95,6 +98,22 @@ BufferCache& cache() {
 
 }  // namespace
 
+namespace {
+
+// The DataPtr context of a cached block: its address and size, to give it back when it dies.
+struct CachedBlock {
+  void* data;
+  size_t bytes;
+};
+
+void give_back(void* context) {
+  auto* block = static_cast<CachedBlock*>(context);
+  cache().give(block->data, block->bytes);
+  delete block;
+}
+
+}  // namespace
+
 at::Tensor empty_big(at::IntArrayRef sizes, const at::TensorOptions& options) {
   TORCH_INTERNAL_ASSERT(options.device().is_cpu(), "empty_big allocates CPU tensors only");
   int64_t numel = 1;
@@ -104,7 +123,16 @@ at::Tensor empty_big(at::IntArrayRef sizes, const at::TensorOptions& options) {
   if (nbytes < kMinCachedBytes || !c.enabled()) return at::empty(sizes, options);
   const size_t n = static_cast<size_t>(nbytes);
   void* data = c.take(n);
-  return at::from_blob(data, sizes, [n](void* p) { cache().give(p, n); }, options);
+  // A resizable storage with the CPU allocator, as at::empty makes: resize_ beyond the block
+  // allocates a new one there and gives this block back to the cache.
+  c10::DataPtr ptr(data, new CachedBlock{data, n}, &give_back, c10::Device(c10::kCPU));
+  c10::Storage storage(c10::Storage::use_byte_size_t(), nbytes, std::move(ptr), c10::GetCPUAllocator(),
+                       /*resizable=*/true);
+  std::vector<int64_t> strides(sizes.size(), 1);
+  for (int64_t d = static_cast<int64_t>(sizes.size()) - 2; d >= 0; --d) {
+    strides[d] = strides[d + 1] * std::max<int64_t>(sizes[d + 1], 1);
+  }
+  return at::empty({0}, options).set_(storage, 0, sizes, strides);
 }
 
 int64_t buffer_cache_bytes() { return cache().idle_bytes(); }
