@@ -304,54 +304,6 @@ def test_deterministic():
 
 
 @pytest.mark.parametrize("mask_detach", [True, False])
-def test_mask_detach_switch(mask_detach):
-    torch.manual_seed(0)
-    block = UpdateBlock(corr_channels=18, hidden_dim=8, context_dim=8, motion_corr_dims=(8, 8),
-                        motion_state_dims=(4, 4), motion_dim=16, head_dims=(4, 4), mask_dim=8, mask_detach=mask_detach)
-    b, h, w = 1, 4, 5
-    net = torch.rand(b, 8, h, w, requires_grad=True)
-    net_out, mask, dd, dsf = block(net, block.prepare(torch.rand(b, 8, h, w)), torch.rand(b, 18, h, w), torch.rand(b, 2, h, w),
-                                   torch.rand(b, 1, h, w), torch.rand(b, 3, h, w))
-    assert mask.shape == (b, 576, h, w) and dd.shape == (b, 1, h, w) and dsf.shape == (b, 3, h, w)
-    # A loss on the mask only: reaches the GRU (and the incoming hidden state) iff the mask is not detached.
-    gru_params = list(block.gru.parameters())
-    grads = torch.autograd.grad(mask.square().sum(), gru_params + [net], allow_unused=True, retain_graph=True)
-    reached = any(g is not None and g.abs().sum() > 0 for g in grads)
-    assert reached == (not mask_detach)
-    mask_grads = torch.autograd.grad(mask.sum(), list(block.mask.parameters()))
-    assert all(g is not None for g in mask_grads)
-
-
-def test_alternate_corr_gives_same_outputs():
-    img1, img2 = smooth_pair(1, H, W)
-    K = intrinsics(1, H, W)
-    a = tiny_model()(img1, img2, K)
-    b = tiny_model(alternate_corr=True)(img1, img2, K)
-    for x, y in zip(a.disp + a.sf, b.disp + b.sf):
-        torch.testing.assert_close(x, y, rtol=1e-4, atol=1e-5)
-
-
-def test_deterministic():
-    img1, img2 = smooth_pair(1, H, W)
-    K = intrinsics(1, H, W)
-    m1, m2 = tiny_model(seed=3), tiny_model(seed=3)
-    o1, o2, o3 = m1(img1, img2, K), m2(img1, img2, K), m1(img1, img2, K)
-    for x, y, z in zip(o1.disp + o1.sf + o1.flow, o2.disp + o2.sf + o2.flow, o3.disp + o3.sf + o3.flow):
-        assert torch.equal(x, y) and torch.equal(x, z)
-    assert not torch.equal(o1.disp[-1], tiny_model(seed=4)(img1, img2, K).disp[-1])
-
-
-def test_mixed_precision_outputs_float32():
-    model = tiny_model(mixed_precision=True)
-    img1, img2 = smooth_pair(1, H, W)
-    out = model(img1, img2, intrinsics(1, H, W), iters=2)
-    for t in out.disp + out.sf + out.flow:
-        assert t.dtype == torch.float32 and torch.isfinite(t).all()
-    ref = tiny_model()(img1, img2, intrinsics(1, H, W), iters=2)
-    assert (out.disp[-1] - ref.disp[-1]).abs().max() < 0.02  # bf16 encoders/update, fp32 geometry
-
-
-@pytest.mark.parametrize("mask_detach", [True, False])
 def test_mask_detach_in_model(mask_detach):
     # Zero last layers of both update heads: the states never change, so the upsampled outputs
     # depend on the GRU only through the mask (the heads' backward passes zero through W = 0).
