@@ -2,12 +2,32 @@
 
 from __future__ import annotations
 
-from typing import Optional
+from typing import Literal, Optional
 
 import torch
 from torch import Tensor
 
-__all__ = ["check_map", "check_same_shape", "check_mask", "masked_mean", "channel_norm"]
+__all__ = [
+    "OutOfImage",
+    "OUT_OF_IMAGE_MODES",
+    "check_out_of_image",
+    "check_map",
+    "check_same_shape",
+    "check_mask",
+    "masked_mean",
+    "channel_norm",
+]
+
+OutOfImage = Literal["exclude", "zero"]
+#: What the photometric and point terms do with a pixel whose match leaves the other image (some
+#: bilinear tap outside): leave it out of the means, or keep it with a zeroed sample (the release).
+OUT_OF_IMAGE_MODES = ("exclude", "zero")
+
+
+def check_out_of_image(out_of_image: str) -> None:
+    """Raise ValueError unless ``out_of_image`` is one of :data:`OUT_OF_IMAGE_MODES`."""
+    if out_of_image not in OUT_OF_IMAGE_MODES:
+        raise ValueError(f"out_of_image must be one of {OUT_OF_IMAGE_MODES}, got {out_of_image!r}")
 
 
 def check_map(tensor: Tensor, name: str, channels: Optional[int] = None) -> None:

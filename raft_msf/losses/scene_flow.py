@@ -8,16 +8,22 @@ p2' = pi(K (P2 + s_b)); samples are bilinear (``ops.bilinear_sample``):
     smoothness  = mean(S_pix(s_f, I_1) / (|P1| + eps))       + mean(S_pix(s_b, I_2) / (|P2| + eps))
     consistency = mean_{O_f} |s_f + s_b(p1')| / (|P1| + eps)  + mean_{O_b} |s_b + s_f(p2')| / (|P2| + eps)
 
-O_f = disocclusion(F_b) AND O_disp(t) AND inside(p1'), O_b likewise, with F the induced
-optical flows; each disocclusion mask has its own half-batch fallback before the AND.
+O_f = disocclusion(F_b) AND O_disp(t) AND inside(p1') (no inside(p1') with
+``out_of_image="zero"``), O_b likewise, with F the induced optical flows; each disocclusion mask
+has its own half-batch fallback before the AND.
 
-Decision, inside(p'): pixels whose projection p' leaves the other image (some bilinear tap
-outside, ``ops.bilinear_sample``'s mask) are left out. Self-Mono-SF instead sets their warped
-image and points to 0 and keeps them wherever the splat mask says visible, which happens along
-the borders (the bilinear splat gives a border pixel more than half a pixel's mass while its
-own projection falls just outside). There the point term |P1 + s_f - 0| / |P1| ~ 1 pulls s_f
-towards -P1 and the image term compares with black; with the exact scene flow of a rendered
-scene those border rows alone gave a point loss of ~0.06 instead of ~0.
+Decision, inside(p') (``out_of_image``): by default (``"exclude"``) pixels whose projection p'
+leaves the other image (some bilinear tap outside, ``ops.bilinear_sample``'s mask) are left
+out. Self-Mono-SF and the RAFT-MSF release (``"zero"``) instead set their warped image, points
+(and here the warped scene flow of the consistency term) to 0 before rho and the norms, and
+keep them in the means wherever the splat mask says visible, which happens along the borders
+(the bilinear splat gives a border pixel more than half a pixel's mass while its own
+projection falls just outside). There the point term |P1 + s_f - 0| / |P1| ~ 1 pulls s_f
+towards -P1 and the image term compares with black (and the zeros enter the SSIM windows of
+the neighbouring pixels); with the exact scene flow of a rendered scene those border rows alone
+gave a point loss of ~0.06 instead of ~0. The release's validity test is ``grid_sample(ones)
+>= 1``, which float rounding also fails at some interior matches: not reproduced here
+(:class:`raft_msf.losses.SelfSupSceneFlowLoss` gives its measured size).
 The consistency term is not Self-Mono-SF's (it is weighted 0 unless asked for): with the frame
 convention of :mod:`raft_msf.data.synthetic` (P + s_f is the point at t+1 in the camera frame of
 t+1), the backward scene flow at the matching pixel is exactly -s_f for every point visible in
@@ -41,8 +47,8 @@ from torch import Tensor
 
 from .. import ops
 from ..geometry import KITTI_BASELINE_M, backproject, check_intrinsics, disp_to_depth
-from ._utils import channel_norm, check_map, check_mask, check_same_shape, masked_mean
-from .occlusion import disocclusion_mask
+from ._utils import OutOfImage, channel_norm, check_map, check_mask, check_out_of_image, check_same_shape, masked_mean
+from .occlusion import SplatRule, check_splat_rule, disocclusion_mask
 from .photometric import DEFAULT_SSIM_WEIGHT, Photometric, photometric_distance
 from .smoothness import DEFAULT_SMOOTH_BETA, edge_aware_smoothness_map
 
@@ -74,6 +80,7 @@ def _one_direction(
     smooth_beta: float,
     photometric: Photometric,
     consistency_grad: bool,
+    out_of_image: OutOfImage,
 ) -> Tuple[Tensor, Tensor, Tensor, Tensor]:
     """(image, points, smoothness, consistency) of one direction src -> tgt; coords_src = p' (B, 2, H, W)."""
     # Separate sampling calls, so that the backward scatters a gradient only into the maps that
@@ -85,7 +92,13 @@ def _one_direction(
         points_warp, sf_warp = samples.split([3, 3], dim=1)
     else:
         points_warp, _ = ops.bilinear_sample(points_tgt, coords_src)
-    mask_src = mask_src & inside.bool()
+    if out_of_image == "exclude":
+        mask_src = mask_src & inside.bool()
+    else:
+        img_warp = img_warp * inside
+        points_warp = points_warp * inside
+        if consistency_grad:
+            sf_warp = sf_warp * inside
     image = masked_mean(photometric_distance(img_src, img_warp, ssim_weight, photometric), mask_src)
     norm_src = channel_norm(points_src) + POINT_NORM_EPS
     point_error = channel_norm(points_src + sf_src - points_warp) / norm_src
@@ -94,6 +107,8 @@ def _one_direction(
     with contextlib.nullcontext() if consistency_grad else torch.no_grad():
         if not consistency_grad:
             sf_warp, _ = ops.bilinear_sample(sf_tgt, coords_src)
+            if out_of_image == "zero":
+                sf_warp = sf_warp * inside
         consistency = masked_mean(channel_norm(sf_src + sf_warp) / norm_src, mask_src)
     return image, points, smoothness, consistency
 
@@ -114,6 +129,8 @@ def scene_flow_loss(
     baseline: float = KITTI_BASELINE_M,
     photometric: Photometric = "ssim_l1",
     consistency_grad: bool = True,
+    out_of_image: OutOfImage = "exclude",
+    splat_rule: SplatRule = "per_tap",
 ) -> SceneFlowLossTerms:
     """Image, 3-D point, 3-D smoothness and forward-backward consistency terms of both scene flows.
 
@@ -136,6 +153,10 @@ def scene_flow_loss(
         consistency_grad: False computes the consistency term without autograd (a value for
             logging, no gradient): for a caller that weighs it 0, it saves the backward through
             the target scene flow's sampling. The other terms and their gradients are unchanged.
+        out_of_image: ``"exclude"`` leaves pixels whose p' leaves the other image out of the
+            means; ``"zero"`` zeroes their samples and keeps them (module docstring).
+        splat_rule: forward-splat rule of the disocclusion masks
+            (:func:`raft_msf.losses.occlusion.splat_visibility`).
 
     Returns:
         SceneFlowLossTerms(image, points, smoothness, consistency), 0-dim tensors (sums of both directions).
@@ -146,6 +167,8 @@ def scene_flow_loss(
         check_map(tensor, name, channels=channels)
         check_same_shape(tensor, img1, name, "img1", dims="bhw")
     check_intrinsics(K)
+    check_out_of_image(out_of_image)
+    check_splat_rule(splat_rule)
     if K.shape[0] != img1.shape[0]:
         raise ValueError(f"K must have one (3, 3) matrix per batch element ({img1.shape[0]}), got {tuple(K.shape)}")
     K = K.to(disp1.dtype)
@@ -158,8 +181,8 @@ def scene_flow_loss(
 
     with torch.no_grad():
         if disocclusion:
-            mask1 = disocclusion_mask(flow_bwd)  # pixels of t hit from t+1
-            mask2 = disocclusion_mask(flow_fwd)
+            mask1 = disocclusion_mask(flow_bwd, splat_rule)  # pixels of t hit from t+1
+            mask2 = disocclusion_mask(flow_fwd, splat_rule)
         else:
             mask1 = torch.ones_like(disp1, dtype=torch.bool)
             mask2 = torch.ones_like(disp2, dtype=torch.bool)
@@ -171,7 +194,7 @@ def scene_flow_loss(
             mask2 = mask2 & occ_disp2
 
     fwd = _one_direction(img1, img2, points1, points2, sf_fwd, sf_bwd, coords_fwd, mask1, ssim_weight, smooth_beta,
-                         photometric, consistency_grad)
+                         photometric, consistency_grad, out_of_image)
     bwd = _one_direction(img2, img1, points2, points1, sf_bwd, sf_fwd, coords_bwd, mask2, ssim_weight, smooth_beta,
-                         photometric, consistency_grad)
+                         photometric, consistency_grad, out_of_image)
     return SceneFlowLossTerms(*(f + b for f, b in zip(fwd, bwd)))

@@ -40,6 +40,32 @@ the lambda weights and the balancing, after the divisor and the resolution facto
 Ablations are switches of this one class (REFERENCE.md 11.4 anti-pattern 2): no points term
 (``sf_points_weight=0``), no occlusion masks (``use_occlusion=False``; the right-view
 disparities may then be ``None``), the release's divisor.
+
+The release setting: ``stereo_shift="width_minus_one", out_of_image="zero",
+splat_rule="release", per_iteration_smooth_divisor=True`` with the other defaults is the RAFT-MSF
+release's ``Loss_SceneFlow_SelfSup`` (REFERENCE.md 4.6): its stereo shift d (W - 1) (P1), its
+out-of-image samples zeroed and kept in the means over the occlusion masks (P4, and with it P2,
+which is no switch of its own: a kept sample is in the mean, an excluded one is not, and an
+excluded sample counted in a mean's denominator would be a third rule that neither loss uses),
+its splat rule (P5). Two float-rounding details are not reproduced
+(tests/losses/test_release_loss.py measures both on its rendered batch, 2 x 64 x 208 at 4
+iterations, float64):
+
+* P3: the release tests a scene-flow sample's validity with ``grid_sample(ones) >= 1``, which
+  rounding fails (one ulp below 1) at matches well inside the image; those are zeroed and
+  compared with black like out-of-image ones. Here validity is exact (p' in [0, W-1] x [0, H-1]).
+  Which matches fail depends on the last bit of the coordinates, i.e. on the exact sequence of
+  float operations and on the device's ``grid_sample`` kernel, so another implementation cannot
+  reproduce the same set. The effect is not small: on the test batch 1.6 % of the in-image
+  matches fail, which moves the total by 14 %, the scene-flow image term by 19 % and the point
+  term by 7 %.
+* P6: the release's projection divides by z + 1e-8, ``raft_msf.ops.project_scene_flow`` by
+  max(z, 1e-3): 1.8e-9 of the total in float64, exactly 0 in float32 (1e-8 is below half an ulp
+  of any z > 0.25 m).
+
+With the release's rules for these two, the test's re-implementation of the release agrees with
+the release's own losses.py; with raft_msf's, the release setting agrees with it to 1e-14 in the
+values and 1e-12 in the gradients.
 """
 
 from __future__ import annotations
@@ -52,9 +78,9 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from ..geometry import KITTI_BASELINE_M, check_intrinsics, flip_intrinsics, pool_intrinsics
-from ._utils import check_map, check_same_shape
-from .disparity import disparity_loss
-from .occlusion import stereo_occlusion_mask
+from ._utils import OutOfImage, check_map, check_out_of_image, check_same_shape
+from .disparity import StereoShift, check_stereo_shift, disparity_loss
+from .occlusion import SplatRule, check_splat_rule, stereo_occlusion_mask
 from .photometric import DEFAULT_SSIM_WEIGHT, PHOTOMETRIC_KINDS, Photometric
 from .scene_flow import scene_flow_loss
 from .smoothness import DEFAULT_SMOOTH_BETA
@@ -238,6 +264,16 @@ class SelfSupSceneFlowLoss(nn.Module):
             pixels as d / 2^s, so its photometric error stays informative for motions far
             beyond the one or two pixels where a full-resolution image gradient points the
             right way (coarse-to-fine photometric loss). 1: the paper (full resolution only).
+        stereo_shift: pixels of stereo shift per unit of disparity in the stereo reconstruction:
+            ``"width"`` (W, the depth's and the masks' convention) or ``"width_minus_one"``
+            (W - 1, the release; :mod:`raft_msf.losses.disparity`).
+        out_of_image: pixels whose match leaves the other image: ``"exclude"`` leaves them out
+            of the photometric and point means; ``"zero"`` (the release) keeps them wherever the
+            occlusion masks say visible, with zeroed samples (:mod:`raft_msf.losses.scene_flow`;
+            in the stereo term the zero-padded taps, :mod:`raft_msf.losses.disparity`).
+        splat_rule: forward-splat rule of all occlusion masks: ``"per_tap"`` or ``"release"``
+            (Self-Mono-SF's kernel: a splat with a tap outside is dropped whole, the batch's
+            last pixel never splats; :mod:`raft_msf.losses.occlusion`).
     """
 
     def __init__(
@@ -256,6 +292,9 @@ class SelfSupSceneFlowLoss(nn.Module):
         sf_photometric: Photometric = "ssim_l1",
         balance: str = "max",
         sf_image_scales: int = 1,
+        stereo_shift: StereoShift = "width",
+        out_of_image: OutOfImage = "exclude",
+        splat_rule: SplatRule = "per_tap",
     ) -> None:
         super().__init__()
         for name, value in (
@@ -280,6 +319,9 @@ class SelfSupSceneFlowLoss(nn.Module):
             raise ValueError(f"sf_image_scales must be an int >= 1, got {sf_image_scales!r}")
         if sf_photometric not in PHOTOMETRIC_KINDS:
             raise ValueError(f"sf_photometric must be one of {PHOTOMETRIC_KINDS}, got {sf_photometric!r}")
+        check_stereo_shift(stereo_shift)
+        check_out_of_image(out_of_image)
+        check_splat_rule(splat_rule)
         self.ssim_weight = ssim_weight
         self.disp_smooth_weight = disp_smooth_weight
         self.sf_points_weight = sf_points_weight
@@ -294,6 +336,9 @@ class SelfSupSceneFlowLoss(nn.Module):
         self.sf_photometric = sf_photometric
         self.balance = balance
         self.sf_image_scales = sf_image_scales
+        self.stereo_shift = stereo_shift
+        self.out_of_image = out_of_image
+        self.splat_rule = splat_rule
 
     def extra_repr(self) -> str:
         return (
@@ -304,7 +349,8 @@ class SelfSupSceneFlowLoss(nn.Module):
             f"per_iteration_smooth_divisor={self.per_iteration_smooth_divisor}, baseline={self.baseline}, "
             f"use_occlusion={self.use_occlusion}, smooth_reference_width={self.smooth_reference_width}, "
             f"sf_photometric={self.sf_photometric!r}, balance={self.balance!r}, "
-            f"sf_image_scales={self.sf_image_scales}"
+            f"sf_image_scales={self.sf_image_scales}, stereo_shift={self.stereo_shift!r}, "
+            f"out_of_image={self.out_of_image!r}, splat_rule={self.splat_rule!r}"
         )
 
     def _check_predictions(
@@ -358,6 +404,7 @@ class SelfSupSceneFlowLoss(nn.Module):
             left1, left2, down(disp1), down(disp2), down(sf_fwd), down(sf_bwd), K, down_mask(occ1), down_mask(occ2),
             disocclusion=self.use_occlusion, ssim_weight=self.ssim_weight, smooth_beta=self.smooth_beta,
             baseline=self.baseline, photometric=self.sf_photometric, consistency_grad=False,
+            out_of_image=self.out_of_image, splat_rule=self.splat_rule,
         ).image
 
     def forward(
@@ -396,12 +443,14 @@ class SelfSupSceneFlowLoss(nn.Module):
         for i, weight in enumerate(sequence_weights(n, self.gamma)):
             divisor = (SMOOTH_DIVISOR_BASE**i if self.per_iteration_smooth_divisor else 1.0) / resolution
             if self.use_occlusion:
-                occ1 = stereo_occlusion_mask(disp_r1[i])
-                occ2 = stereo_occlusion_mask(disp_r2[i])
+                occ1 = stereo_occlusion_mask(disp_r1[i], self.splat_rule)
+                occ2 = stereo_occlusion_mask(disp_r2[i], self.splat_rule)
             else:
                 occ1 = occ2 = None
-            disp_t1 = disparity_loss(images.left1, images.right1, fwd.disp[i], occ1, self.ssim_weight, self.smooth_beta)
-            disp_t2 = disparity_loss(images.left2, images.right2, bwd.disp[i], occ2, self.ssim_weight, self.smooth_beta)
+            disp_t1 = disparity_loss(images.left1, images.right1, fwd.disp[i], occ1, self.ssim_weight, self.smooth_beta,
+                                     self.stereo_shift, self.out_of_image)
+            disp_t2 = disparity_loss(images.left2, images.right2, bwd.disp[i], occ2, self.ssim_weight, self.smooth_beta,
+                                     self.stereo_shift, self.out_of_image)
             disp_photo = disp_t1.photometric + disp_t2.photometric
             disp_smooth = (disp_t1.smoothness + disp_t2.smoothness) / divisor
             sf = scene_flow_loss(
@@ -420,6 +469,8 @@ class SelfSupSceneFlowLoss(nn.Module):
                 baseline=self.baseline,
                 photometric=self.sf_photometric,
                 consistency_grad=self.sf_consistency_weight > 0,
+                out_of_image=self.out_of_image,
+                splat_rule=self.splat_rule,
             )
             sf_image = sf.image
             for coarse in coarse_inputs:

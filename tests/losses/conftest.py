@@ -164,3 +164,89 @@ def scene_factory():
 def texture_fn():
     """texture(u, v) -> (3, ...) smooth RGB texture at continuous pixel positions."""
     return texture
+
+
+#: A KITTI aspect ratio (the paper's training crops are 256 x 832), small enough for float64 tests.
+LOSS_BATCH_HEIGHT, LOSS_BATCH_WIDTH = 64, 208
+
+
+@dataclass
+class LossBatch:
+    """A rendered batch with per-iteration predictions: images (B, 3, H, W) in [0, 1], K (B, 3, 3),
+    disparities (fractions of W) and scene flows (metres), lists over the iterations, first first."""
+
+    left1: Tensor
+    left2: Tensor
+    right1: Tensor
+    right2: Tensor
+    K: Tensor
+    disp_l1: List[Tensor]
+    disp_l2: List[Tensor]
+    sf_f: List[Tensor]
+    sf_b: List[Tensor]
+    disp_r1: List[Tensor]
+    disp_r2: List[Tensor]
+
+
+def _right_view_disparity(disp_left: "np.ndarray") -> "np.ndarray":
+    """Right-view disparity (pixels) from the left one: d_r(x) = d_l(x + d_r(x)), a few fixed-point steps."""
+    import numpy as np
+
+    u = np.arange(disp_left.shape[-1], dtype=np.float64)
+    disp_right = disp_left.copy()
+    for _ in range(3):
+        disp_right = np.stack([np.interp(u + dr, u, dl) for dr, dl in zip(disp_right, disp_left)])
+    return disp_right
+
+
+def make_loss_batch(iters: int = 4, batch: int = 2, height: int = LOSS_BATCH_HEIGHT, width: int = LOSS_BATCH_WIDTH,
+                    seed: int = 0) -> LossBatch:
+    """Frames of the synthetic driving world (raft_msf.data.synthetic) with the ground truth perturbed per
+    iteration by smooth random fields whose amplitude shrinks with the iteration (a converging network).
+
+    The disparity of t+1 is the ground truth of frame t+1; the backward scene flow is approximated by
+    minus the scene flow t+1 -> t+2 (constant speeds); the right-view disparities by a fixed point of the
+    left ones. float64, leaf tensors without grad.
+    """
+    import numpy as np
+
+    from raft_msf.data.synthetic import SyntheticConfig, make_scene, render_gt, render_pair
+
+    config = SyntheticConfig(height=height, width=width, supersample=1)
+    frames = {k: [] for k in ("l1", "l2", "r1", "r2", "d1", "d2", "sf", "sb", "dr1", "dr2", "K")}
+    for index in range(batch):
+        scene = make_scene(config, "raw", index, num_frames=3)
+        pair = render_pair(scene, 0, config)
+        next_gt = render_gt(scene, 1)
+        for key, name in (("l1", "image_2_10"), ("l2", "image_2_11"), ("r1", "image_3_10"), ("r2", "image_3_11")):
+            frames[key].append(pair[name].astype(np.float64).transpose(2, 0, 1) / 255.0)
+        frames["d1"].append(pair["disp0"][None].astype(np.float64))
+        frames["d2"].append(next_gt["disp0"][None].astype(np.float64))
+        frames["dr1"].append(_right_view_disparity(pair["disp0"].astype(np.float64))[None])
+        frames["dr2"].append(_right_view_disparity(next_gt["disp0"].astype(np.float64))[None])
+        frames["sf"].append(pair["sf"].astype(np.float64).transpose(2, 0, 1))
+        frames["sb"].append(-next_gt["sf"].astype(np.float64).transpose(2, 0, 1))
+        frames["K"].append(scene.K.astype(np.float64))
+    t = {k: torch.from_numpy(np.stack(v)) for k, v in frames.items()}
+    generator = torch.Generator().manual_seed(seed)
+
+    def smooth_noise(channels: int) -> Tensor:
+        coarse = torch.randn(batch, channels, 4, 13, generator=generator, dtype=torch.float64)
+        return torch.nn.functional.interpolate(coarse, size=(height, width), mode="bilinear", align_corners=True)
+
+    lists = {k: [] for k in ("disp_l1", "disp_l2", "sf_f", "sf_b", "disp_r1", "disp_r2")}
+    for i in range(iters):
+        amplitude = 0.3 * (iters - i) / iters
+        lists["disp_l1"].append(t["d1"] / width * (1 + amplitude * smooth_noise(1)))
+        lists["disp_l2"].append(t["d2"] / width * (1 + amplitude * smooth_noise(1)))
+        lists["sf_f"].append(t["sf"] + amplitude * smooth_noise(3))
+        lists["sf_b"].append(t["sb"] + amplitude * smooth_noise(3))
+        lists["disp_r1"].append(t["dr1"] / width * (1 + amplitude * smooth_noise(1)))
+        lists["disp_r2"].append(t["dr2"] / width * (1 + amplitude * smooth_noise(1)))
+    return LossBatch(t["l1"], t["l2"], t["r1"], t["r2"], t["K"], **lists)
+
+
+@pytest.fixture(scope="module")
+def loss_batch() -> LossBatch:
+    """make_loss_batch(): 2 x (64 x 208) rendered frames, 4 iterations of predictions, float64."""
+    return make_loss_batch()

@@ -1,6 +1,7 @@
 import pytest
 import torch
 
+from raft_msf import ops
 from raft_msf.losses import scene_flow_loss, stereo_occlusion_mask
 
 
@@ -121,3 +122,21 @@ def test_bad_inputs_raise(plane_scene):
         scene_flow_loss(s.img_l1, s.img_l2, s.disp_l1, s.disp_l2, s.sf_fwd, s.sf_bwd, s.K[0])
     with pytest.raises(ValueError, match="one .3, 3. matrix per batch"):
         scene_flow_loss(s.img_l1, s.img_l2, s.disp_l1, s.disp_l2, s.sf_fwd, s.sf_bwd, s.K.expand(2, 3, 3))
+
+
+def test_out_of_image_zero_keeps_the_out_of_view_matches_with_zeroed_samples(scene_factory):
+    # The exact rigid motion: every in-image match has zero point error, so with "zero" the point term is the
+    # out-of-view pixels' |P + s - 0| / |P| (about 1 each) averaged over the stereo masks (no disocclusion masks).
+    s = scene_factory(translation=(0.4, 0.0, -0.4))
+    exclude = _loss(s, disocclusion=False)
+    zero = _loss(s, disocclusion=False, out_of_image="zero")
+    coords, _ = ops.project_scene_flow(s.disp_l1, s.sf_fwd, s.K)
+    _, inside = ops.bilinear_sample(s.img_l2, coords)
+    out_of_view = 1 - inside.mean()
+    assert exclude.points < 1e-8 and out_of_view > 0.02
+    assert zero.points > 0.9 * out_of_view and zero.image > exclude.image
+    assert torch.equal(zero.smoothness, exclude.smoothness)
+    with pytest.raises(ValueError, match="out_of_image must be one of"):
+        _loss(s, out_of_image="nan")
+    with pytest.raises(ValueError, match="splat_rule must be one of"):
+        _loss(s, splat_rule="atomic")
