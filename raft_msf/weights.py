@@ -11,11 +11,12 @@ model.safetensors, or any ``.safetensors`` file that carries the config in its m
 has a ``<stem>.json`` beside it).
 
 :func:`convert_released_checkpoint` turns the released RAFT-MSF ``.ckpt`` (a torch pickle,
-read with ``weights_only=True``) into this format.
+read with ``weights_only=True``) into the ``release`` model preset, and into this format.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import re
 from pathlib import Path
@@ -26,7 +27,7 @@ from safetensors import safe_open
 from safetensors.torch import save_file
 
 from .io_utils import atomic_path, atomic_write_text
-from .model import RAFTMSF, RAFTMSFConfig
+from .model import RAFTMSF, RAFTMSFConfig, load_config
 
 __all__ = ["WEIGHTS_FILE", "CONFIG_FILE", "save_weights", "load_weights", "load_state_dict_strict",
            "convert_released_state_dict", "convert_released_checkpoint"]
@@ -122,6 +123,10 @@ def load_weights(path: PathLike, map_location: Union[str, torch.device] = "cpu",
 
 # ---- the released checkpoint ---------------------------------------------------------------
 
+#: Prefixes of the release's saved names: ``ModelAndLoss._model`` and the DistributedDataParallel
+#: wrapper (the published checkpoint has both, ``_model.module.``; the release's loader strips them).
+_RELEASE_PREFIXES = ("_model.", "module.")
+
 # Released module names -> ours (Bayrambai/raft-msf models/raft_sf.py, update.py, extractor.py).
 _RENAMES = [
     (r"^disp_head\.0\.0\.", "disp_init_head.layers.0."),
@@ -137,22 +142,29 @@ _RENAMES = [
     (r"^update_block\.conv_d1\.(\d)\.0\.", lambda m: f"update_block.disp_head.{2 * int(m.group(1))}."),
     (r"^update_block\.conv_sf\.(\d)\.0\.", lambda m: f"update_block.sf_head.{2 * int(m.group(1))}."),
 ]
+# Dropped: the unused sf_head, RAFT's leftover flow_head (in the release's first checkpoints) and the
+# encoders' norm3, which is the same BatchNorm as downsample.1 (stored under both names).
 _DROP = (re.compile(r"^sf_head\."), re.compile(r"^update_block\.flow_head\."), re.compile(r"\.norm3\."))
 
 
 def convert_released_state_dict(state_dict: Mapping[str, torch.Tensor]) -> Dict[str, torch.Tensor]:
-    """Map a released RAFT-MSF state dict onto :class:`RAFTMSF` (default config) names.
+    """Map a released RAFT-MSF state dict onto :class:`RAFTMSF` names.
 
-    Strips the ``_model.`` / ``module.`` prefixes, drops the unused ``sf_head``, leftover RAFT
-    ``flow_head`` keys and the encoders' ``norm3`` aliases (the same BatchNorm is also stored
-    as ``downsample.1``), and renames the update-block and init-head modules.
+    Strips the ``_model.`` / ``module.`` prefixes (any of them, in that order), drops the unused
+    ``sf_head``, leftover RAFT ``update_block.flow_head`` keys and the encoders' ``norm3`` aliases
+    (the same BatchNorm is also stored as ``downsample.1``), and renames the update-block and
+    init-head modules. Which keys the result must hold is checked when it is loaded
+    (:func:`load_state_dict_strict`).
+
+    Raises:
+        ValueError: a value is not a tensor (the key is named).
     """
     out: Dict[str, torch.Tensor] = {}
     for key, value in state_dict.items():
         if not isinstance(value, torch.Tensor):
-            continue
+            raise ValueError(f"released state dict entry {key!r} is a {type(value).__name__}, expected a tensor")
         k = key
-        for prefix in ("_model.", "module."):
+        for prefix in _RELEASE_PREFIXES:
             if k.startswith(prefix):
                 k = k[len(prefix):]
         if any(p.search(k) for p in _DROP):
@@ -163,20 +175,49 @@ def convert_released_state_dict(state_dict: Mapping[str, torch.Tensor]) -> Dict[
     return out
 
 
-def convert_released_checkpoint(ckpt_path: PathLike, out_dir: Optional[PathLike] = None, **config_overrides) -> RAFTMSF:
-    """Load the released ``checkpoint_*.ckpt`` (with ``torch.load(weights_only=True)``) into a RAFTMSF.
+def _released_state(ckpt: object, ckpt_path: PathLike) -> Mapping[str, torch.Tensor]:
+    """The state dict of a loaded release checkpoint: wrapped ``{"state_dict": {...}, ...}`` or bare."""
+    if not isinstance(ckpt, Mapping):
+        raise ValueError(f"{ckpt_path}: expected the release's checkpoint (a dict with a 'state_dict' entry) "
+                         f"or a bare state dict, got a {type(ckpt).__name__}")
+    if "state_dict" in ckpt:
+        state = ckpt["state_dict"]
+        if not isinstance(state, Mapping):
+            raise ValueError(f"{ckpt_path}: 'state_dict' holds a {type(state).__name__}, expected a dict of tensors")
+        return state
+    others = sorted(str(k) for k, v in ckpt.items() if not isinstance(v, torch.Tensor))
+    if others or not ckpt:
+        shown = ", ".join(others[:8]) + (f", ... ({len(others) - 8} more)" if len(others) > 8 else "")
+        raise ValueError(f"{ckpt_path}: neither the release's checkpoint (no 'state_dict' entry) nor a bare state dict "
+                         f"of tensors ({'empty' if not ckpt else 'non-tensor entries: ' + shown})")
+    return ckpt
 
-    The model uses the default config with ``disp_init_grad=False`` and ``first_lookup_raw_logit=True``
-    (the release's behaviour; override with keyword arguments). Written with :func:`save_weights`
-    to ``out_dir`` when given.
+
+def convert_released_checkpoint(ckpt_path: PathLike, out_dir: Optional[PathLike] = None, **config_overrides) -> RAFTMSF:
+    """Load the released ``.ckpt`` (``torch.load(weights_only=True)``) into the ``release`` preset.
+
+    Args:
+        ckpt_path: the release's checkpoint, ``{"state_dict": {"_model.module.<name>": tensor, ...}, ...}``
+            as its training saves it, or a bare state dict (with or without the prefixes).
+        out_dir: also written there with :func:`save_weights`; :func:`load_weights` then restores
+            the release's config with the weights.
+        config_overrides: :class:`RAFTMSFConfig` fields that replace the preset's (e.g. ``iters=6``).
+
+    Returns:
+        The model, built from ``load_config("release")`` plus the overrides.
+
+    Raises:
+        ValueError: not a checkpoint, an unknown override, or tensors that do not match the model
+            (missing, unexpected and mismatched keys are listed by their converted names).
     """
+    config = load_config("release")
+    unknown = sorted(set(config_overrides) - {f.name for f in dataclasses.fields(RAFTMSFConfig)})
+    if unknown:
+        raise ValueError(f"unknown RAFTMSFConfig field(s) in the overrides: {', '.join(unknown)}")
+    config = dataclasses.replace(config, **config_overrides)
     ckpt = torch.load(str(ckpt_path), map_location="cpu", weights_only=True)
-    state = ckpt.get("state_dict", ckpt) if isinstance(ckpt, dict) else None
-    if not isinstance(state, dict):
-        raise ValueError(f"{ckpt_path}: expected a dict with a 'state_dict' entry, got {type(ckpt).__name__}")
-    settings = dict(disp_init_grad=False, first_lookup_raw_logit=True)
-    settings.update(config_overrides)
-    model = RAFTMSF(**settings)
+    state = _released_state(ckpt, ckpt_path)
+    model = RAFTMSF.from_config(config)
     load_state_dict_strict(model, convert_released_state_dict(state), source=f"converted tensors of {ckpt_path}")
     if out_dir is not None:
         save_weights(model, out_dir)

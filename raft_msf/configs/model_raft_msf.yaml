@@ -1,4 +1,7 @@
-# RAFT-MSF at the released size (without the unused sf_head): 5,743,871 parameters.
+# The project's recommended RAFT-MSF at the released size (without the unused sf_head): 5,743,871 parameters.
+# NOT the release: the switches marked "release:" differ from the authors' code (docs/flow_learning.md measures
+# why). The release, behaviour for behaviour, is model_release.yaml (load_config("release")); the README's
+# "release vs recommended" table lists every difference.
 # Flat mapping of raft_msf.model.RAFTMSFConfig fields (= RAFTMSF constructor arguments).
 feature_dim: 256
 hidden_dim: 128
@@ -14,11 +17,11 @@ head_dims: [64, 32]
 mask_dim: 256
 disp_init: two_convs
 disp_init_dim: 128
-disp_init_grad: true
+disp_init_grad: true           # release: false (the init head is detached and never trains)
 mask_detach: true
 mask_init: bilinear            # release: default (PyTorch init)
 upsample_padding: replicate    # release: zeros
-first_lookup_raw_logit: false
+first_lookup_raw_logit: false  # release: true (the first lookup uses logit * 0.3 without the sigmoid)
 sf_update_scale: 1.0           # metres per unit of the sf head's output (the release: 1)
 iters: 10
 mixed_precision: false

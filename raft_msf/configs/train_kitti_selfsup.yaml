@@ -1,4 +1,8 @@
-# RAFT-MSF self-supervised training on KITTI raw, the paper's / release's settings (REFERENCE.md §8).
+# RAFT-MSF self-supervised training on KITTI raw: the project's recommended recipe at the paper's scale.
+# NOT the release: the lines marked "release:" differ from the authors' code, and the README's "release vs
+# recommended" table lists every difference with its reason. The release's recipe, exactly where raft_msf can
+# reproduce it, is train_kitti_release.yaml (with model_release.yaml).
+# Data, augmentation, optimiser, schedule, iterations and precision are the release's (REFERENCE.md §8).
 #
 # Global batch 8 = 4 GPUs x 2 per GPU (the release's commented 4-GPU DDP launch):
 #   torchrun --standalone --nproc_per_node=4 -m raft_msf.train --config raft_msf/configs/train_kitti_selfsup.yaml \
@@ -14,7 +18,7 @@ data:
   val_split_file: null               # e.g. valid_files.txt: self-supervised loss on the validation split
   crop_size: [370, 1224]             # dataset-level random crop (then augmentation resizes to 256x832)
   flip_prob: 0.5
-  image_ext: auto
+  image_ext: auto                    # png preferred where both exist (release: jpg)
   on_error: raise
   num_workers: 12
 augmentation:
@@ -23,15 +27,18 @@ augmentation:
   scale_range: [0.93, 1.0]
   max_translation: 0.07
   photometric_prob: 0.5
-model: model_raft_msf.yaml           # the released architecture (without the unused sf_head)
+model: model_raft_msf.yaml           # the recommended model at the released size (release: model_release.yaml)
 loss:
   ssim_weight: 0.85
   disp_smooth_weight: 0.1
   sf_points_weight: 0.2
   sf_smooth_weight: 200.0
   gamma: 0.8
-  per_iteration_smooth_divisor: false  # true = the release's 2^ii divisor of the smoothness terms
+  per_iteration_smooth_divisor: false  # release: true (the smoothness of iteration i divided by 2^i)
   baseline: 0.54
+  stereo_shift: width                # release: width_minus_one (stereo shift d * (W - 1))
+  out_of_image: exclude              # release: zero (out-of-image matches zeroed and averaged)
+  splat_rule: per_tap                # release: release (Self-Mono-SF's forward-warp kernel)
 optim:
   lr: 1.0e-4
   betas: [0.9, 0.999]
@@ -45,6 +52,7 @@ batch_size: 2                        # per process
 grad_accum_steps: 1
 total_steps: 200000
 mixed_precision: fp16                # the release's GradScaler + autocast (CUDA); bf16 on CPU
+passes: batched                      # both directions as one batch of 2B (release: per_direction)
 checkpoint_every: 5000
 keep_checkpoints: 3
 val_every: 0

@@ -14,7 +14,7 @@ augmentation:
   enabled: true
   output_size: [64, 208]             # half of the 128x416 synthetic frames
 model: model_small.yaml
-loss:                                # the CPU recipe (docs/flow_learning.md); the paper's loss is train_kitti_selfsup.yaml
+loss:                                # the CPU recipe (docs/flow_learning.md); the paper's loss: train_kitti_selfsup.yaml, the release's: train_kitti_release.yaml
   smooth_reference_width: 832        # smoothness at the paper's balance for this width: x (W/832)^2
   sf_consistency_weight: 1.0         # forward-backward scene-flow consistency: no direction-blind motion
   balance: none                      # L_D + L_S (the paper max-balances them)

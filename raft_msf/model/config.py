@@ -31,7 +31,13 @@ _TUPLE_FIELDS = {"encoder_dims": 3, "motion_corr_dims": 2, "motion_state_dims": 
 
 @dataclass
 class RAFTMSFConfig:
-    """Every architecture and behaviour switch of RAFT-MSF. Defaults = the released model without its unused sf_head.
+    """Every architecture and behaviour switch of RAFT-MSF.
+
+    Defaults = the project's recommended model at the released size (``load_config("raft_msf")``,
+    configs/model_raft_msf.yaml). The released model, behaviour for behaviour, is the preset
+    ``load_config("release")`` (configs/model_release.yaml: ``disp_init_grad=False``,
+    ``mask_init='default'``, ``upsample_padding='zeros'``, ``first_lookup_raw_logit=True``);
+    neither stores the release's unused sf_head.
 
     Sizes:
         feature_dim: feature-encoder (fnet, instance norm) output channels.
@@ -182,11 +188,16 @@ class RAFTMSFConfig:
 
 
 #: Named configs shipped with the package: raft_msf/configs/model_<name>.yaml.
-PRESETS = ("raft_msf", "small")
+PRESETS = ("raft_msf", "release", "small")
 
 
 def load_config(name_or_path: Union[str, os.PathLike]) -> RAFTMSFConfig:
-    """A shipped preset by name ('raft_msf' = release size, 'small' = CPU demo size) or a .yaml/.json file."""
+    """A shipped preset by name or a .yaml/.json file.
+
+    Presets: 'raft_msf' (the recommended model at the released size), 'release' (the released
+    model's behaviour exactly, what :func:`raft_msf.weights.convert_released_checkpoint` builds),
+    'small' (CPU demo size).
+    """
     text = str(name_or_path)
     if text in PRESETS:
         return RAFTMSFConfig.from_yaml(Path(__file__).resolve().parent.parent / "configs" / f"model_{text}.yaml")

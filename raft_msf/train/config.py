@@ -47,6 +47,10 @@ __all__ = [
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
 
 MixedPrecision = Literal["none", "bf16", "fp16"]
+#: How the trainer runs the two directions of a pair: one batch of 2B (``forward_bidirectional``)
+#: or one model call per direction (the release's run_raft; see ``trainer.PerDirectionPasses``).
+Passes = Literal["batched", "per_direction"]
+PASSES = ("batched", "per_direction")
 
 
 class ConfigError(ValueError):
@@ -112,6 +116,9 @@ class LossConfig:
     sf_photometric: Literal["ssim_l1", "census"] = "ssim_l1"  # scene-flow image term: Self-Mono-SF's or a soft census
     balance: Literal["max", "none"] = "max"  # L_D, L_S rescaled to the larger (the paper) or summed
     sf_image_scales: int = 1  # sf image term averaged over full and 2x, 4x, ... downsampled copies; 1: the paper
+    stereo_shift: Literal["width", "width_minus_one"] = "width"  # stereo shift d*W, or d*(W-1) (the release)
+    out_of_image: Literal["exclude", "zero"] = "exclude"  # matches leaving the image: left out, or zeroed (the release)
+    splat_rule: Literal["per_tap", "release"] = "per_tap"  # occlusion splat: taps dropped singly, or the release's kernel
 
 
 @dataclass
@@ -158,6 +165,9 @@ class TrainConfig:
     grad_accum_steps: int = 1
     total_steps: int = 1000
     mixed_precision: MixedPrecision = "none"  # bf16 works on CPU and GPU; fp16 (with GradScaler) needs CUDA
+    # batched: both directions as one batch of 2B (the context encoder's batch norm sees both frames);
+    # per_direction: one call per direction, as the release (batch norm per direction's batch of B)
+    passes: Passes = "batched"
     checkpoint_every: int = 1000
     keep_checkpoints: int = 3  # numbered checkpoints kept (the newest); 0: keep all
     disparity_only_steps: int = 0  # train on L_D alone for the first N steps (sf terms still logged); 0: the paper
@@ -248,6 +258,8 @@ class TrainConfig:
             raise ConfigError(f"iters must be >= 1 or null, got {self.iters}")
         if self.mixed_precision not in ("none", "bf16", "fp16"):
             raise ConfigError(f"mixed_precision must be one of none, bf16, fp16, got {self.mixed_precision!r}")
+        if self.passes not in PASSES:
+            raise ConfigError(f"passes must be one of {', '.join(PASSES)}, got {self.passes!r}")
         if not 0.0 <= self.data.flip_prob <= 1.0:
             raise ConfigError(f"data.flip_prob must be in [0, 1], got {self.data.flip_prob}")
         if self.optim.lr <= 0:

@@ -2,7 +2,8 @@
 
 One optimizer step = ``grad_accum_steps`` micro-batches of ``batch_size`` samples on each of the
 ``world_size`` processes; per micro-batch: batch augmentation (``SceneFlowAugmentation``, its own
-``torch.Generator``), the four passes of ``run_selfsup_passes`` (right view under no_grad), the
+``torch.Generator``), the four passes of ``run_selfsup_passes`` (right view under no_grad; both
+directions as one batch, or as separate calls with ``passes: per_direction``), the
 ``SelfSupSceneFlowLoss``, backward (scaled by the GradScaler for fp16). Then unscale, clip the
 global gradient norm, Adam step, MultiStepLR step (milestones in optimizer steps).
 
@@ -43,7 +44,7 @@ from .grad_stats import grouped_grad_norms
 from .schedule import build_scheduler
 from .distributed import DistInfo, StepBatchSampler, all_reduce_mean, barrier, init_distributed
 
-__all__ = ["TrainResult", "Trainer", "train", "JsonlLogger", "mix_seed"]
+__all__ = ["TrainResult", "Trainer", "train", "JsonlLogger", "mix_seed", "PerDirectionPasses"]
 
 _IMAGE_KEYS = ("l1", "l2", "r1", "r2")
 
@@ -186,6 +187,28 @@ def _seed_everything(seed: int) -> None:
     torch.manual_seed(mix_seed(seed, 3))
 
 
+class PerDirectionPasses:
+    """A model whose ``forward_bidirectional`` runs the two directions as two calls of the model.
+
+    The release's ``run_raft`` is called once per direction (and per view), so in training mode
+    the context encoder's batch norm normalises each direction's batch of B on its own and
+    updates its running statistics once per call; ``RAFTMSF.forward_bidirectional`` runs both
+    directions as one batch of 2B. :func:`raft_msf.losses.run_selfsup_passes` given this wrapper
+    makes the four passes the release's four calls, in its order (L1->L2, L2->L1, flipped
+    R1->R2, flipped R2->R1). The trainer uses it for ``passes: per_direction``.
+    """
+
+    def __init__(self, model: nn.Module):
+        self.model = model
+
+    def forward_bidirectional(self, img1: Tensor, img2: Tensor, K: Tensor, K2: Optional[Tensor] = None, *,
+                              iters: Optional[int] = None, final_only: bool = False):
+        """(model(img1, img2, K), model(img2, img1, K2)); K2 defaults to K. Same outputs as ``RAFTMSF.forward_bidirectional``."""
+        K2 = K if K2 is None else K2
+        return (self.model(img1, img2, K, iters=iters, final_only=final_only),
+                self.model(img2, img1, K2, iters=iters, final_only=final_only))
+
+
 class _StepModule(nn.Module):
     """model + loss in one module, so DistributedDataParallel sees the whole step in one forward."""
 
@@ -215,6 +238,13 @@ class Trainer:
             raise ConfigError(
                 "mixed_precision=bf16 on CUDA is not supported: the model's autocast uses float16 on CUDA "
                 "(use mixed_precision=fp16, or none)"
+            )
+        if (self.dist.distributed and not config.ddp_find_unused_parameters and not config.model.disp_init_grad
+                and config.model.disp_init != "zero"):
+            raise ConfigError(
+                "model.disp_init_grad=false leaves the disparity-init head without a gradient (the release's "
+                "detached init), and DistributedDataParallel then fails at the second step: set "
+                "ddp_find_unused_parameters=true (train_kitti_release.yaml does)"
             )
         if config.num_threads is not None:
             torch.set_num_threads(int(config.num_threads))
@@ -328,7 +358,8 @@ class Trainer:
         from raft_msf.losses import StereoImages, run_selfsup_passes
 
         images = StereoImages(batch["l1"], batch["l2"], batch["r1"], batch["r2"])
-        passes = run_selfsup_passes(model, images, batch["K_l"], batch["K_r"])
+        runner = PerDirectionPasses(model) if self.config.passes == "per_direction" else model
+        passes = run_selfsup_passes(runner, images, batch["K_l"], batch["K_r"])
         out = loss_fn(images, batch["K_l"], *passes, include_sf=include_sf)
         return out.total, out.terms, passes.fwd
 
