@@ -75,6 +75,20 @@ DEMO_PRESETS: Dict[str, Dict[str, Any]] = {
     # About half an hour on 2 cores: twice the steps on the same drives. With twice the drives as
     # well (--num-sequences 12) the measured run learned no motion (docs/flow_learning.md, (e)).
     "long": {"train_steps": 1000},
+    # The release's setting at the demo's scale (the small model and world, 500 steps): the model
+    # switches of model_release.yaml, the loss of train_kitti_release.yaml (its three exact rules,
+    # the 2^i smoothness divisor, max balancing, neither the CPU recipe's consistency term nor its
+    # width-scaled smoothness), one model call per direction, lr 1e-4, no sf_update_scale.
+    "release": {
+        "lr": 1e-4,
+        "train_overrides": (
+            "model.disp_init_grad=false", "model.mask_init=default", "model.upsample_padding=zeros",
+            "model.first_lookup_raw_logit=true", "model.sf_update_scale=1",
+            "loss.per_iteration_smooth_divisor=true", "loss.stereo_shift=width_minus_one",
+            "loss.out_of_image=zero", "loss.splat_rule=release", "loss.balance=max",
+            "loss.sf_consistency_weight=0", "loss.smooth_reference_width=null", "passes=per_direction",
+        ),
+    },
 }
 
 
@@ -86,4 +100,8 @@ def demo_config(preset: str = "default", **fields: Any) -> DemoConfig:
     unknown = sorted(set(fields) - known)
     if unknown:
         raise ValueError(f"unknown demo option(s): {', '.join(unknown)}")
-    return DemoConfig(**{**DEMO_PRESETS[preset], **fields, "preset": preset})
+    values = {**DEMO_PRESETS[preset], **fields, "preset": preset}
+    # explicit --set overrides come after the preset's own (they add to them, and win on a clash)
+    values["train_overrides"] = (tuple(DEMO_PRESETS[preset].get("train_overrides", ()))
+                                 + tuple(fields.get("train_overrides", ())))
+    return DemoConfig(**values)
