@@ -14,7 +14,7 @@ Conventions (used everywhere in the package):
 
 from __future__ import annotations
 
-from typing import Tuple
+from typing import Literal, Tuple
 
 import torch
 from torch import Tensor
@@ -29,6 +29,9 @@ __all__ = [
     "scale_intrinsics",
     "pool_intrinsics",
     "crop_intrinsics",
+    "FLIP_CONVENTIONS",
+    "FlipConvention",
+    "check_flip_convention",
     "flip_intrinsics",
     "pixel_grid",
     "disp_to_depth",
@@ -88,13 +91,31 @@ def crop_intrinsics(K: Tensor, x0: float, y0: float) -> Tensor:
     return out
 
 
-def flip_intrinsics(K: Tensor, width: int) -> Tensor:
-    """Intrinsics of the horizontally flipped image: u -> W-1-u, so c_x -> W-1-c_x.
+#: How a horizontal flip of a W-pixel-wide image moves the principal point: ``"pixel"``,
+#: c_x -> W - 1 - c_x (the mirror u -> W - 1 - u of pixel centres at integers, this module's
+#: convention), or ``"release"``, c_x -> W - c_x (Self-Mono-SF and the RAFT-MSF release: its
+#: augmentations.py, datasets/kitti_raw_monosf.py and the evaluation's ``input_k_l1_flip_aug``).
+FlipConvention = Literal["pixel", "release"]
+FLIP_CONVENTIONS = ("pixel", "release")
 
-    Self-Mono-SF writes W - c_x; with pixel centres at integers the mirror is W - 1 - c_x.
+
+def check_flip_convention(convention: str, name: str = "flip_convention") -> None:
+    """Raise ValueError unless ``convention`` is one of :data:`FLIP_CONVENTIONS`."""
+    if convention not in FLIP_CONVENTIONS:
+        raise ValueError(f"{name} must be one of {', '.join(FLIP_CONVENTIONS)}, got {convention!r}")
+
+
+def flip_intrinsics(K: Tensor, width: int, convention: FlipConvention = "pixel") -> Tensor:
+    """Intrinsics (B, 3, 3) of the horizontally flipped image of width ``width``.
+
+    ``convention="pixel"``: u -> W-1-u, so c_x -> W-1-c_x (pixel centres at integers, exact).
+    ``convention="release"``: c_x -> W-c_x, as Self-Mono-SF and the RAFT-MSF release write it
+    (the flipped image's principal point then sits one pixel right of the mirror's).
     """
+    check_flip_convention(convention, "convention")
+    mirror = width - 1 if convention == "pixel" else width
     out = K.clone()
-    out[:, 0, 2] = (width - 1) - K[:, 0, 2]
+    out[:, 0, 2] = mirror - K[:, 0, 2]
     return out
 
 

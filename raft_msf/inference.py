@@ -14,7 +14,15 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from .geometry import MAX_DEPTH_M, MIN_DEPTH_M, disp_to_depth, flip_intrinsics, scale_intrinsics
+from .geometry import (
+    MAX_DEPTH_M,
+    MIN_DEPTH_M,
+    FlipConvention,
+    check_flip_convention,
+    disp_to_depth,
+    flip_intrinsics,
+    scale_intrinsics,
+)
 from .model import RAFTMSF
 from .model.frozen import as_inference_model
 from .ops import project_scene_flow
@@ -147,6 +155,7 @@ def predict(
     *,
     size: Optional[Tuple[int, int]] = (256, 832),
     flip_postprocess: bool = False,
+    flip_convention: FlipConvention = "pixel",
     baseline: Optional[float] = None,
     iters: Optional[int] = None,
 ) -> Prediction:
@@ -164,6 +173,8 @@ def predict(
             align_corners=True) with K scaled. None runs at the input size (must be multiples of 8).
         flip_postprocess: also run on the horizontally flipped pair (flipped K) and blend
             (:func:`flip_postprocess`); twice the cost.
+        flip_convention: principal point of the flipped pair (:func:`raft_msf.geometry.flip_intrinsics`):
+            ``"pixel"``, W - 1 - c_x, or ``"release"``, W - c_x (the release's ``input_k_l1_flip_aug``).
         baseline: metres per unit of the network's disparity; the network runs with the
             baseline of its config, and a different value here rescales depth and scene flow by
             baseline / model.config.baseline (optical flow unchanged up to the depth clamp).
@@ -181,6 +192,7 @@ def predict(
         raise ValueError(f"image1 and image2 must have the same size, got {tuple(x1.shape[-3:])} and {tuple(x2.shape[-3:])}"
                          + ("" if x1.shape[0] == x2.shape[0] else f" with batches {x1.shape[0]} and {x2.shape[0]}"))
     batched = batched1 or batched2
+    check_flip_convention(flip_convention)
     b, _, height, width = x1.shape
     K_in = _intrinsics_to_tensor(K, b)
     net_size = (height, width) if size is None else (int(size[0]), int(size[1]))
@@ -206,7 +218,7 @@ def predict(
             K_net = _scale_for_resize(K_in, (height, width), net_size).to(device)
             if flip_postprocess:
                 # Plain and flipped pairs in one batch (eval mode: no batch statistics are shared).
-                K_flip = flip_intrinsics(K_net, net_size[1])
+                K_flip = flip_intrinsics(K_net, net_size[1], flip_convention)
                 out = net(torch.cat([x1n, torch.flip(x1n, dims=[3])]), torch.cat([x2n, torch.flip(x2n, dims=[3])]),
                           torch.cat([K_net, K_flip]), iters=iters, final_only=True)
                 disp_r, sf_r = flip_back(out.disp[-1][b:], out.sf[-1][b:])

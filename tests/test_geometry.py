@@ -96,6 +96,21 @@ def test_flip_intrinsics_mirrors_projection():
     assert u_flipped == pytest.approx(width - 1 - u)
 
 
+def test_flip_intrinsics_release_convention():
+    """The release's flip (augmentations.py: k_flip[:, 0, 2] = W - k[:, 0, 2]); the default stays W - 1 - c_x."""
+    K = torch.stack([make_K(fx=70.0, fy=60.0, cx=cx, cy=9.5)[0] for cx in (13.25, 30.0)])
+    width = 48
+    release = K.clone()
+    release[:, 0, 2] = width - K[:, 0, 2]
+    assert torch.equal(g.flip_intrinsics(K, width, convention="release"), release)
+    pixel = K.clone()
+    pixel[:, 0, 2] = (width - 1) - K[:, 0, 2]
+    assert torch.equal(g.flip_intrinsics(K, width), pixel)
+    assert torch.equal(g.flip_intrinsics(K, width, "pixel"), pixel)
+    with pytest.raises(ValueError, match="convention must be one of pixel, release, got 'W'"):
+        g.flip_intrinsics(K, width, "W")
+
+
 def test_check_intrinsics_errors():
     with pytest.raises(ValueError, match=r"K must be a \(B, 3, 3\) intrinsics tensor, got shape \(3, 3\)"):
         g.check_intrinsics(torch.eye(3))

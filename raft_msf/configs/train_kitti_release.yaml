@@ -1,8 +1,9 @@
 # The released RAFT-MSF training recipe (Bayrambai/raft-msf scripts/train_monosf_selfsup_kitti_raw.sh, main.py,
 # core/, augmentations.py, datasets/kitti_raw_monosf.py, losses.py; REFERENCE.md §3-§8): the release's data,
-# augmentation, model, loss, optimiser, schedule, iterations and precision. What raft_msf cannot make identical
-# (random streams, the release's augmentation sampling grid, W - c_x flips, best-checkpoint selection, fp16
-# rounding inside the update block) is listed in the README's "release vs recommended" table.
+# augmentation (its sampling grid: augmentation.geometry), flips (flip_convention: c_x -> W - c_x), model, loss,
+# optimiser, schedule, iterations and precision. What raft_msf cannot make identical (random streams,
+# best-checkpoint selection, fp16 rounding inside the update block) is listed in the README's "release vs
+# recommended" table.
 # The project's recommended recipe is train_kitti_selfsup.yaml.
 #
 # Global batch 8 = 4 processes x 2: the released checkpoint's names start with "_model.module.", i.e. it was
@@ -39,6 +40,7 @@ augmentation:                        # Augmentation_SceneFlow (photometric=True)
   color_range: [0.8, 1.2]
   photometric_per_sample: false
   exact_corners: false
+  geometry: release                  # the release's grid: images sampled at (W-1)/W of where its K says (0-1 px lag)
 model: model_release.yaml            # the released model's behaviour (load_config("release"))
 loss:                                # Loss_SceneFlow_SelfSup of the release (losses.py)
   ssim_weight: 0.85
@@ -74,6 +76,7 @@ grad_accum_steps: 1
 total_steps: 199950                  # 62 epochs x 3,225
 mixed_precision: fp16                # --mixed_precision=True: GradScaler + float16 autocast (CUDA only)
 passes: per_direction                # one run_raft per direction and view: batch norm per call's batch of B
+flip_convention: release             # flipped images (dataset flip, right-view passes) get c_x' = W - c_x
 ddp_find_unused_parameters: true     # the release's DDP setting; the detached init head gets no gradient
 checkpoint_every: 3225               # once per epoch, as the release saves
 keep_checkpoints: 3

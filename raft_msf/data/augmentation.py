@@ -19,6 +19,21 @@ resampled image shows it (tested). With ``exact_corners=True`` the factor is
 first and last crop pixels (align_corners=True resize of the crop); K is again exactly
 consistent. The two differ by < 0.5 px at the image border.
 
+``geometry="release"`` reproduces the RAFT-MSF release's (and Self-Mono-SF's) sampling instead
+(augmentations.py ``Augmentation_ScaleCrop``). Its intrinsics describe the map
+
+    output pixel u' <-> source u = x_r + u' / s_x,   x_r = x0 + 1 / (2 s_x)
+
+(it centres the resized grid at (W_out - 1)/2 but the crop at W/2 + t_x, a half output pixel
+right of the field's crop start), while its images are sampled through a normalisation by W
+that ``grid_sample(align_corners=True)`` undoes with W - 1: they show source u·(W - 1)/W. The
+images therefore lag their intrinsics by u/W source pixels, from 0 at the left edge to almost
+1 px at the right (v/H likewise); ``aug_offset``/``aug_resize`` report the intrinsics' map.
+That grid never leaves the image (its first sample is at >= (W - 1)/(2 W s_x) > 0, its last at
+<= (W - 1)(1 - 1/(2 W s_x)) < W - 1, since x0 >= 0 and x0 + floor(W·s) <= W), so the release's
+zero padding and the border padding here give the same images. ``exact_corners`` has no meaning
+there and must stay False.
+
 The translation bound guarantees the nominal crop [x0, x0 + floor(W·s) - 1] lies inside the
 image ((W - floor(W·s))/2 >= (1 - s)·W/2 >= |t_x|), so nothing needs resampling; the start is
 still clamped as a guard. When the crop is upsampled (floor(W·s) < W_out) the last output column
@@ -39,7 +54,7 @@ Determinism: all random numbers come from the ``generator`` argument (a CPU
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Dict, List, Optional, Sequence, Tuple, Union
+from typing import Dict, List, Literal, Optional, Sequence, Tuple, Union
 
 import torch
 import torch.nn.functional as F
@@ -47,15 +62,32 @@ from torch import Tensor, nn
 
 from .. import geometry
 
-__all__ = ["AugmentationParams", "SceneFlowAugmentation", "ResizeOnly", "resize_only", "resample_crop", "IMAGE_KEYS"]
+__all__ = [
+    "AugmentationParams",
+    "SceneFlowAugmentation",
+    "ResizeOnly",
+    "resize_only",
+    "resample_crop",
+    "IMAGE_KEYS",
+    "GEOMETRIES",
+    "Geometry",
+]
 
 IMAGE_KEYS = ("l1", "l2", "r1", "r2")
 K_KEYS = ("K_l", "K_r")
+#: Crop-and-resize geometry: images and intrinsics on one map ("consistent"), or the release's
+#: sampling grid and intrinsics ("release"; module docstring).
+Geometry = Literal["consistent", "release"]
+GEOMETRIES = ("consistent", "release")
 
 
 @dataclass
 class AugmentationParams:
-    """Per-sample parameters (CPU float64 tensors): crop start, resize factors, photometric values."""
+    """Per-sample parameters (CPU float64 tensors): crop start, resize factors, photometric values.
+
+    ``offset``/``resize`` are the map the intrinsics follow, ``image_offset``/``image_resize`` the
+    one the images are sampled with (the same tensors, except with ``geometry="release"``).
+    """
 
     scale: Tensor  # (B,) s
     crop_size: Tensor  # (B, 2) (h_s, w_s) = floor(H·s), floor(W·s)
@@ -65,6 +97,8 @@ class AugmentationParams:
     gamma: Tensor  # (B,)
     brightness: Tensor  # (B,)
     color: Tensor  # (B, 3)
+    image_offset: Tensor  # (B, 2) start of the images' sampling map
+    image_resize: Tensor  # (B, 2) its resize factors
 
 
 def _uniform(lo: float, hi: float, shape: Tuple[int, ...], generator: Optional[torch.Generator]) -> Tensor:
@@ -138,6 +172,7 @@ class SceneFlowAugmentation(nn.Module):
         color_range: Tuple[float, float] = (0.8, 1.2),
         photometric_per_sample: bool = False,
         exact_corners: bool = False,
+        geometry: Geometry = "consistent",
     ) -> None:
         super().__init__()
         self.output_size = (int(output_size[0]), int(output_size[1]))
@@ -157,12 +192,19 @@ class SceneFlowAugmentation(nn.Module):
         self.color_range = _check_range("color_range", color_range)
         self.photometric_per_sample = bool(photometric_per_sample)
         self.exact_corners = bool(exact_corners)
+        if geometry not in GEOMETRIES:
+            raise ValueError(f"geometry must be one of {', '.join(GEOMETRIES)}, got {geometry!r}")
+        if geometry == "release" and self.exact_corners:
+            raise ValueError(
+                "exact_corners=True is a choice of the consistent geometry; geometry='release' needs exact_corners=False"
+            )
+        self.geometry = geometry
 
     def extra_repr(self) -> str:
         return (
             f"output_size={self.output_size}, scale_range={self.scale_range}, max_translation={self.max_translation}, "
             f"photometric_prob={self.photometric_prob}, per_sample={self.photometric_per_sample}, "
-            f"exact_corners={self.exact_corners}"
+            f"exact_corners={self.exact_corners}, geometry={self.geometry!r}"
         )
 
     def sample_params(
@@ -180,6 +222,13 @@ class SceneFlowAugmentation(nn.Module):
         start = torch.minimum(start.clamp(min=0.0), size.unsqueeze(0) - crop)  # guard (see module doc)
         out = torch.tensor(self.output_size, dtype=torch.float64).unsqueeze(0)
         resize = (out - 1.0) / (crop - 1.0) if self.exact_corners else out / crop
+        image_start, image_resize = start, resize
+        if self.geometry == "release":
+            # intrinsics: the release's crop start, half an output pixel right of the field's
+            start = start + 0.5 / resize
+            # images: the release samples at (size - 1) / size of the position its intrinsics claim
+            shrink = (size - 1.0) / size
+            image_start, image_resize = start * shrink, resize / shrink
         n_coins = b if self.photometric_per_sample else 1
         coins = torch.rand((n_coins,), generator=generator, dtype=torch.float64) < self.photometric_prob
         photometric = coins.expand(b).clone()
@@ -195,6 +244,8 @@ class SceneFlowAugmentation(nn.Module):
             gamma=gamma,
             brightness=brightness,
             color=color,
+            image_offset=image_start.flip(1),
+            image_resize=image_resize.flip(1),
         )
 
     @staticmethod
@@ -214,7 +265,7 @@ class SceneFlowAugmentation(nn.Module):
         b, h, w = _check_batch(batch)
         params = self.sample_params(b, h, w, generator)
         stacked = torch.cat([batch[k] for k in IMAGE_KEYS], dim=1)  # (B, 12, H, W): one resampling
-        out_images = resample_crop(stacked, params.offset, params.resize, self.output_size)
+        out_images = resample_crop(stacked, params.image_offset, params.image_resize, self.output_size)
         out_images = self.apply_photometric(out_images, params)
         out = dict(batch)
         for i, key in enumerate(IMAGE_KEYS):

@@ -17,7 +17,8 @@ Per item, with a random generator seeded from (seed, epoch, index):
 2. with probability ``flip_prob``, a horizontal flip that swaps the views, so that the result
    is again a left/right pair: new left = flipped right, new right = flipped left, and
    K_l' = flip(K_r), K_r' = flip(K_l) with c_x -> W-1-c_x (``geometry.flip_intrinsics``,
-   pixel centres at integers; Self-Mono-SF writes W - c_x).
+   pixel centres at integers), or c_x -> W - c_x with ``flip_convention="release"`` (as
+   Self-Mono-SF's and the release's datasets/kitti_raw_monosf.py write it).
 
 Decisions:
 
@@ -80,6 +81,8 @@ class KittiRawDataset(Dataset):
         image_ext: ``"png"``, ``"jpg"`` or ``"auto"`` (per file, png preferred if both exist).
         crop_size: (height, width) of the random crop, or None for no crop.
         flip_prob: probability of the view-swapping horizontal flip.
+        flip_convention: principal point of a flipped image, ``"pixel"`` (W - 1 - c_x) or
+            ``"release"`` (W - c_x); :func:`raft_msf.geometry.flip_intrinsics`.
         seed: base seed; the item draw depends only on (seed, epoch, index).
         on_error: ``"raise"`` or ``"skip"`` (see module docstring).
         max_skip: how many replacement indices ``"skip"`` tries before raising.
@@ -107,6 +110,7 @@ class KittiRawDataset(Dataset):
         seed: int = 0,
         on_error: str = "raise",
         max_skip: int = 16,
+        flip_convention: geometry.FlipConvention = "pixel",
     ) -> None:
         super().__init__()
         self.root = Path(root)
@@ -124,6 +128,8 @@ class KittiRawDataset(Dataset):
             raise ValueError(f"seed must be >= 0, got {seed}")
         if not 0.0 <= flip_prob <= 1.0:
             raise ValueError(f"flip_prob must be in [0, 1], got {flip_prob}")
+        geometry.check_flip_convention(flip_convention)
+        self.flip_convention = flip_convention
         self.image_ext = image_ext
         self.crop_size = crop_size
         self.flip_prob = float(flip_prob)
@@ -298,7 +304,7 @@ class KittiRawDataset(Dataset):
         if flipped:
             # new left = flipped right, new right = flipped left (a valid stereo pair again)
             l1, l2, r1, r2 = (img[:, ::-1] for img in (r1, r2, l1, l2))
-            K_l, K_r = geometry.flip_intrinsics(K_r, cw), geometry.flip_intrinsics(K_l, cw)
+            K_l, K_r = (geometry.flip_intrinsics(K, cw, self.flip_convention) for K in (K_r, K_l))
 
         def to_tensor(img: np.ndarray) -> torch.Tensor:
             return torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1).float().div_(255.0)
@@ -321,7 +327,8 @@ class KittiRawDataset(Dataset):
         return (
             f"KittiRawDataset(root={str(self.root)!r}, split_file={str(self.split_file)!r}, samples={len(self)}, "
             f"dropped={self.num_dropped}, image_ext={self.image_ext!r}, crop_size={self.crop_size}, "
-            f"flip_prob={self.flip_prob}, seed={self.seed}, on_error={self.on_error!r})"
+            f"flip_prob={self.flip_prob}, flip_convention={self.flip_convention!r}, seed={self.seed}, "
+            f"on_error={self.on_error!r})"
         )
 
 

@@ -8,7 +8,8 @@ Protocol of :func:`evaluate_kitti2015` (§7.1, Self-Mono-SF / RAFT-MSF ``Eval_Sc
    so ``bidirectional=False`` gives the same numbers with half the passes), the LAST iteration is
    used;
 3. flip post-processing (§7.4): the same passes on the horizontally flipped images with
-   :func:`raft_msf.geometry.flip_intrinsics`, flipped back (scene-flow x negated) and blended with
+   :func:`raft_msf.geometry.flip_intrinsics` (``flip_convention``: c_x -> W - 1 - c_x, or W - c_x as
+   the release's ``input_k_l1_flip_aug``), flipped back (scene-flow x negated) and blended with
    :func:`raft_msf.inference.flip_postprocess`;
 4. disparity (width fraction) and scene flow are upsampled to the GT size (bilinear,
    align_corners=True); disparity × W_gt gives pixels; scene flow is metric and not rescaled;
@@ -44,6 +45,8 @@ from ..geometry import (
     MIN_DEPTH_M,
     disp_after_scene_flow,
     disp_to_depth,
+    FlipConvention,
+    check_flip_convention,
     flip_intrinsics,
     scale_intrinsics,
     scene_flow_to_optical_flow,
@@ -115,13 +118,16 @@ def predict_scene_flow(
     iters: Optional[int] = None,
     flip_postprocess: bool = True,
     bidirectional: bool = True,
+    flip_convention: FlipConvention = "pixel",
 ) -> Tuple[Tensor, Tensor]:
     """Disparity (B, 1, h, w) width fraction and scene flow (B, 3, h, w) m at network resolution.
 
     ``image1``/``image2`` are float (B, 3, H, W) in [0, 1] (or uint8, divided by 255) at the original
     size, ``K`` (B, 3, 3) or (3, 3) their intrinsics. Steps 1–3 of the module docstring; ``size=None``
-    runs at the input size. Runs under ``torch.inference_mode``; the caller sets ``model.eval()``.
+    runs at the input size; ``flip_convention`` as :func:`raft_msf.geometry.flip_intrinsics`. Runs under
+    ``torch.inference_mode``; the caller sets ``model.eval()``.
     """
+    check_flip_convention(flip_convention)
     if image1.dtype == torch.uint8:
         image1 = image1.float() / 255.0
         image2 = image2.float() / 255.0
@@ -141,7 +147,7 @@ def predict_scene_flow(
         if flip_postprocess:
             w = image1.shape[-1]
             disp_f, sf_f = _run(
-                model, image1.flip(-1), image2.flip(-1), flip_intrinsics(K, w), iters, bidirectional
+                model, image1.flip(-1), image2.flip(-1), flip_intrinsics(K, w, flip_convention), iters, bidirectional
             )
             disp_r, sf_r = flip_back(disp_f, sf_f)
             disp = blend_flipped(disp, disp_r)
@@ -190,12 +196,14 @@ def predict_kitti_outputs(
     bidirectional: bool = True,
     device: Union[str, torch.device] = "cpu",
     baseline: float = KITTI_BASELINE_M,
+    flip_convention: FlipConvention = "pixel",
 ) -> Dict[str, np.ndarray]:
     """The full KITTI 2015 protocol for one :class:`~raft_msf.data.kitti2015.Kitti2015Sample`."""
     img1, img2 = (t.to(device) for t in sample.images_float())
     disp, sf = predict_scene_flow(
         model, img1, img2, sample.K.unsqueeze(0).to(device),
         size=size, iters=iters, flip_postprocess=flip_postprocess, bidirectional=bidirectional,
+        flip_convention=flip_convention,
     )
     return upsample_to_gt(disp, sf, sample.K.unsqueeze(0).to(device), (sample.height, sample.width), baseline)
 
@@ -418,6 +426,7 @@ def evaluate_kitti2015(
     error_map_indices: Iterable = (),
     print_table: bool = False,
     baseline: float = KITTI_BASELINE_M,
+    flip_convention: FlipConvention = "pixel",
 ) -> Dict[str, Any]:
     """Evaluate a scene-flow model on KITTI 2015 training with the protocol of the module docstring.
 
@@ -429,6 +438,8 @@ def evaluate_kitti2015(
         size: network input (H, W); None = original size (must be a multiple of 8).
         iters: recurrent iterations (None: the model's default, 10 for RAFT-MSF).
         flip_postprocess: §7.4 flip post-processing (doubles the passes).
+        flip_convention: principal point of the flipped images, ``"pixel"`` (W - 1 - c_x) or
+            ``"release"`` (W - c_x); :func:`raft_msf.geometry.flip_intrinsics`.
         bidirectional: run both directions as the reference does (same numbers, twice the passes).
         json_path, per_image_csv: optional outputs (written atomically).
         error_map_dir, error_map_indices: KITTI log-colour error maps for these frame ids.
@@ -438,6 +449,7 @@ def evaluate_kitti2015(
         ``{"dataset", "title", "num_images", "protocol", "metrics", "seconds", "outputs"}``;
         ``metrics`` as :meth:`SceneFlowMetricAccumulator.compute` (outliers in %).
     """
+    check_flip_convention(flip_convention)
     if isinstance(dataset, (str, Path)):
         from ..data.kitti2015 import Kitti2015Dataset
 
@@ -452,7 +464,7 @@ def evaluate_kitti2015(
             dataset,
             lambda s: predict_kitti_outputs(
                 net, s, size=size, iters=iters, flip_postprocess=flip_postprocess,
-                bidirectional=bidirectional, device=device, baseline=baseline,
+                bidirectional=bidirectional, device=device, baseline=baseline, flip_convention=flip_convention,
             ),
             title="KITTI 2015",
             progress=progress,
@@ -474,6 +486,7 @@ def evaluate_kitti2015(
             "size": None if size is None else [int(size[0]), int(size[1])],
             "iters": iters if iters is not None else getattr(model, "iters", None),
             "flip_postprocess": bool(flip_postprocess),
+            "flip_convention": flip_convention,
             "bidirectional": bool(bidirectional),
             "baseline_m": baseline,
             "outlier_pooling": "pixels pooled over the dataset",
@@ -698,6 +711,7 @@ def evaluate_eigen(
     pooling: str = "image",
     print_table: bool = False,
     baseline: float = KITTI_BASELINE_M,
+    flip_convention: FlipConvention = "pixel",
 ) -> Dict[str, Any]:
     """Monocular depth on the Eigen test split (REFERENCE.md §7.3).
 
@@ -716,6 +730,7 @@ def evaluate_eigen(
     """
     from ..data.kitti_png import read_image
 
+    check_flip_convention(flip_convention)
     root = Path(root)
     entries = _read_split(split_file)
     if not entries:
@@ -744,7 +759,8 @@ def evaluate_eigen(
             h, w = img1.shape[-2:]
             gt_depth = _eigen_gt(root, rel, (h, w), gt)
             disp, _ = predict_scene_flow(
-                net, img1, img2, K, size=size, iters=iters, flip_postprocess=flip_postprocess, bidirectional=False
+                net, img1, img2, K, size=size, iters=iters, flip_postprocess=flip_postprocess, bidirectional=False,
+                flip_convention=flip_convention,
             )
             gh, gw = gt_depth.shape
             if (gh, gw) != (h, w):
@@ -772,6 +788,7 @@ def evaluate_eigen(
             "size": None if size is None else [int(size[0]), int(size[1])],
             "iters": iters if iters is not None else getattr(model, "iters", None),
             "flip_postprocess": bool(flip_postprocess),
+            "flip_convention": flip_convention,
             "min_depth": min_depth,
             "max_depth": max_depth,
             "crop": None,

@@ -23,7 +23,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from ..geometry import KITTI_BASELINE_M
+from ..geometry import KITTI_BASELINE_M, FlipConvention, check_flip_convention
 from ..io_utils import atomic_path
 from ..model.frozen import as_inference_model
 from .evaluator import EVAL_SIZE, _progress, predict_kitti_outputs
@@ -83,6 +83,7 @@ def write_submission(
     device: Union[str, torch.device] = "cpu",
     progress: bool = True,
     baseline: float = KITTI_BASELINE_M,
+    flip_convention: FlipConvention = "pixel",
 ) -> Dict[str, object]:
     """Predict every pair of the KITTI 2015 ``split`` (testing: 200 on the real benchmark) and write a submission.
 
@@ -93,7 +94,7 @@ def write_submission(
         zip_path: also write this zip (atomic: temporary file then rename).
         split: ``"testing"`` for the benchmark; ``"training"`` makes a folder that
             :func:`~raft_msf.eval.evaluator.evaluate_predictions` can score.
-        Others: as ``evaluate_kitti2015``.
+        Others (``flip_convention`` among them): as ``evaluate_kitti2015``.
 
     Returns:
         ``{"num_pairs", "out_dir", "zip", "files"}`` after checking that every expected file exists.
@@ -101,6 +102,7 @@ def write_submission(
     from ..data.kitti2015 import Kitti2015Dataset
     from ..data.kitti_png import write_disparity_png, write_flow_png
 
+    check_flip_convention(flip_convention)
     dataset = Kitti2015Dataset(test_root, split, indices, load_gt=False)
     out_dir = Path(out_dir)
     for folder in SUBMISSION_FOLDERS:
@@ -114,7 +116,7 @@ def write_submission(
             sample = dataset[i]
             pred = predict_kitti_outputs(
                 net, sample, size=size, iters=iters, flip_postprocess=flip_postprocess,
-                bidirectional=bidirectional, device=device, baseline=baseline,
+                bidirectional=bidirectional, device=device, baseline=baseline, flip_convention=flip_convention,
             )
             ones = np.ones((sample.height, sample.width), dtype=bool)
             for folder, key in (("disp_0", "disp1"), ("disp_1", "disp2")):

@@ -77,7 +77,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from ..geometry import KITTI_BASELINE_M, check_intrinsics, flip_intrinsics, pool_intrinsics
+from ..geometry import KITTI_BASELINE_M, FlipConvention, check_flip_convention, check_intrinsics, flip_intrinsics, pool_intrinsics
 from ._utils import OutOfImage, check_map, check_out_of_image, check_same_shape
 from .disparity import StereoShift, check_stereo_shift, disparity_loss
 from .occlusion import SplatRule, check_splat_rule, stereo_occlusion_mask
@@ -196,7 +196,13 @@ def balance_by_max(*losses: Tensor) -> Tensor:
     return total
 
 
-def run_selfsup_passes(model: nn.Module, images: StereoImages, K_l: Tensor, K_r: Optional[Tensor] = None) -> SelfSupPasses:
+def run_selfsup_passes(
+    model: nn.Module,
+    images: StereoImages,
+    K_l: Tensor,
+    K_r: Optional[Tensor] = None,
+    flip_convention: FlipConvention = "pixel",
+) -> SelfSupPasses:
     """The four passes of one training sample (REFERENCE.md 3.5).
 
     Args:
@@ -205,6 +211,9 @@ def run_selfsup_passes(model: nn.Module, images: StereoImages, K_l: Tensor, K_r:
         images: the sample's four (B, 3, H, W) images.
         K_l: (B, 3, 3) left intrinsics for H x W.
         K_r: (B, 3, 3) right intrinsics for H x W; ``None`` uses K_l (rectified KITTI: same f, c).
+        flip_convention: how the flipped right view's principal point is mirrored
+            (:func:`raft_msf.geometry.flip_intrinsics`): ``"pixel"`` (W - 1 - c_x) or
+            ``"release"`` (W - c_x, the release's ``input_k_r1_flip_aug``).
 
     Returns:
         SelfSupPasses(fwd, bwd, disp_r1, disp_r2): the left passes with autograd; the right
@@ -214,10 +223,11 @@ def run_selfsup_passes(model: nn.Module, images: StereoImages, K_l: Tensor, K_r:
     check_intrinsics(K_l, "K_l")
     K_r = K_l if K_r is None else K_r
     check_intrinsics(K_r, "K_r")
+    check_flip_convention(flip_convention)
     fwd, bwd = model.forward_bidirectional(images.left1, images.left2, K_l)
     with torch.no_grad():
         fwd_r, bwd_r = model.forward_bidirectional(
-            images.right1.flip(-1), images.right2.flip(-1), flip_intrinsics(K_r, images.width)
+            images.right1.flip(-1), images.right2.flip(-1), flip_intrinsics(K_r, images.width, flip_convention)
         )
     disp_r1 = [disp.flip(-1) for disp in fwd_r.disp]
     disp_r2 = [disp.flip(-1) for disp in bwd_r.disp]

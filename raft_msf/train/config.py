@@ -24,6 +24,7 @@ from typing import Any, Dict, List, Literal, Mapping, Optional, Sequence, Tuple,
 
 import yaml
 
+from ..geometry import FLIP_CONVENTIONS, FlipConvention
 from ..io_utils import atomic_write_text
 from ..model.config import PRESETS as MODEL_PRESETS
 from ..model.config import load_config as load_model_preset
@@ -96,6 +97,9 @@ class AugmentationConfig:
     color_range: Tuple[float, float] = (0.8, 1.2)
     photometric_per_sample: bool = False
     exact_corners: bool = False
+    # consistent: images and intrinsics on one map; release: the release's sampling grid and
+    # intrinsics (its images lag their intrinsics by 0-1 source px)
+    geometry: Literal["consistent", "release"] = "consistent"
 
 
 @dataclass
@@ -168,6 +172,10 @@ class TrainConfig:
     # batched: both directions as one batch of 2B (the context encoder's batch norm sees both frames);
     # per_direction: one call per direction, as the release (batch norm per direction's batch of B)
     passes: Passes = "batched"
+    # principal point of every flipped image in training (the dataset's view-swapping flip, the
+    # loss's flipped right-view passes, fine-tuning's flipped-left pass): pixel, W - 1 - c_x
+    # (centres at integers); release, W - c_x (raft_msf.geometry.flip_intrinsics)
+    flip_convention: FlipConvention = "pixel"
     checkpoint_every: int = 1000
     keep_checkpoints: int = 3  # numbered checkpoints kept (the newest); 0: keep all
     disparity_only_steps: int = 0  # train on L_D alone for the first N steps (sf terms still logged); 0: the paper
@@ -260,6 +268,13 @@ class TrainConfig:
             raise ConfigError(f"mixed_precision must be one of none, bf16, fp16, got {self.mixed_precision!r}")
         if self.passes not in PASSES:
             raise ConfigError(f"passes must be one of {', '.join(PASSES)}, got {self.passes!r}")
+        if self.augmentation.geometry == "release" and self.augmentation.exact_corners:
+            raise ConfigError(
+                "augmentation.exact_corners=true needs augmentation.geometry=consistent "
+                "(the release's grid has no exact-corner variant)"
+            )
+        if self.flip_convention not in FLIP_CONVENTIONS:
+            raise ConfigError(f"flip_convention must be one of {', '.join(FLIP_CONVENTIONS)}, got {self.flip_convention!r}")
         if not 0.0 <= self.data.flip_prob <= 1.0:
             raise ConfigError(f"data.flip_prob must be in [0, 1], got {self.data.flip_prob}")
         if self.optim.lr <= 0:

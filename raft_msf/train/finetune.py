@@ -5,7 +5,10 @@ ground truth and ``finetune.raw_per_batch`` (3) KITTI raw pairs. The loss
 (:class:`raft_msf.losses.SemiSupFinetuneLoss`) max-balances the self-supervised total of the
 whole batch against the supervised disparity (D1 + D2) and flow terms of the GT part, computed on
 flip-post-processed predictions (a third, flipped-left bidirectional pass with autograd: 6 passes
-per sample as in Self-Mono-SF; the right-view pair runs without autograd).
+per sample as in Self-Mono-SF; the right-view pair runs without autograd). As in training,
+``passes: per_direction`` runs every pair's two directions as two model calls
+(:class:`~raft_msf.train.trainer.PerDirectionPasses`, the release's run_raft calls) and
+``flip_convention`` mirrors the principal point of every flipped pass.
 
 GT examples (Self-Mono-SF fine-tune augmentation): an integer crop of scale s ~ U[0.94, 1] of
 the frame at a random offset, images resized to ``augmentation.output_size`` (K: c -= offset, then
@@ -176,13 +179,15 @@ class FinetuneTrainer(Trainer):
         from raft_msf.losses import FinetuneTargets, StereoImages, run_selfsup_passes
 
         images = StereoImages(batch["l1"], batch["l2"], batch["r1"], batch["r2"])
-        passes = run_selfsup_passes(model, images, batch["K_l"], batch["K_r"])
+        runner = self.pass_runner(model)
+        convention = self.config.flip_convention
+        passes = run_selfsup_passes(runner, images, batch["K_l"], batch["K_r"], convention)
         unsup = loss_fn.selfsup(images, batch["K_l"], *passes, include_sf=include_sf)
         n = batch["num_gt"]
         width = images.width
         # flipped-left pass of the GT examples (with autograd) for the post-processed outputs
-        fwd_f, _ = model.forward_bidirectional(images.left1[:n].flip(-1), images.left2[:n].flip(-1),
-                                               flip_intrinsics(batch["K_l"][:n], width))
+        fwd_f, _ = runner.forward_bidirectional(images.left1[:n].flip(-1), images.left2[:n].flip(-1),
+                                                flip_intrinsics(batch["K_l"][:n], width, convention))
         disp_pp, sf_pp = [], []
         for d, sf, d_f, sf_f in zip(passes.fwd.disp, passes.fwd.sf, fwd_f.disp, fwd_f.sf):
             d_b, sf_b = flip_back(d_f, sf_f)

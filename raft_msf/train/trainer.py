@@ -294,6 +294,7 @@ class Trainer:
             flip_prob=d.flip_prob if train else 0.0,
             seed=self.config.seed,
             on_error=d.on_error,
+            flip_convention=self.config.flip_convention,
         )
 
     def _loader(self, dataset, sampler) -> torch.utils.data.DataLoader:
@@ -350,6 +351,10 @@ class Trainer:
             batch = augment(batch, generator=generator)
         return batch
 
+    def pass_runner(self, model: nn.Module):
+        """What runs a pair's two directions: ``model`` itself (``passes: batched``) or :class:`PerDirectionPasses`."""
+        return PerDirectionPasses(model) if self.config.passes == "per_direction" else model
+
     def compute_loss(self, model: nn.Module, loss_fn: nn.Module, batch: Dict[str, Any], include_sf: bool = True):
         """The four passes and the self-supervised loss; returns (total, terms dict, fwd pass).
 
@@ -358,8 +363,7 @@ class Trainer:
         from raft_msf.losses import StereoImages, run_selfsup_passes
 
         images = StereoImages(batch["l1"], batch["l2"], batch["r1"], batch["r2"])
-        runner = PerDirectionPasses(model) if self.config.passes == "per_direction" else model
-        passes = run_selfsup_passes(runner, images, batch["K_l"], batch["K_r"])
+        passes = run_selfsup_passes(self.pass_runner(model), images, batch["K_l"], batch["K_r"], self.config.flip_convention)
         out = loss_fn(images, batch["K_l"], *passes, include_sf=include_sf)
         return out.total, out.terms, passes.fwd
 

@@ -222,3 +222,111 @@ def test_cuda_batch_matches_cpu():
     for k in KEYS + ("K_l", "K_r"):
         assert gpu[k].is_cuda
         torch.testing.assert_close(gpu[k].cpu(), cpu[k], atol=1e-5, rtol=1e-5)
+
+
+# ---- geometry="release": the RAFT-MSF release's sampling grid -----------------------------------
+
+
+def _release_crop_resize(images, K, scale, t_x, t_y, out_hw):
+    """Augmentation_ScaleCrop of the release's augmentations.py, restated: (images, K) per sample.
+
+    The output grid, centred at ((W_out - 1)/2, (H_out - 1)/2), is scaled by floor(W·s)/W_out,
+    shifted by t (centred source coordinates), normalised by W/2 and sampled with
+    grid_sample(align_corners=True) and zero padding; the intrinsics are cropped at
+    the grid's first point + W/2 and divided by the scale.
+    """
+    b, _, h, w = images.shape
+    h_out, w_out = out_hw
+    imgs, Ks = [], []
+    for i in range(b):
+        sx = float(torch.floor(torch.tensor(w * float(scale[i]), dtype=torch.float64))) / w_out
+        sy = float(torch.floor(torch.tensor(h * float(scale[i]), dtype=torch.float64))) / h_out
+        xc = sx * (torch.arange(w_out, dtype=torch.float64) - (w_out - 1) / 2) + float(t_x[i])
+        yc = sy * (torch.arange(h_out, dtype=torch.float64) - (h_out - 1) / 2) + float(t_y[i])
+        gy, gx = torch.meshgrid(yc / h * 2, xc / w * 2, indexing="ij")
+        grid = torch.stack([gx, gy], dim=-1).unsqueeze(0).to(images.dtype)
+        imgs.append(F.grid_sample(images[i : i + 1], grid, mode="bilinear", padding_mode="zeros", align_corners=True))
+        start_x = sx * (-(w_out - 1) / 2) + float(t_x[i]) + w / 2
+        start_y = sy * (-(h_out - 1) / 2) + float(t_y[i]) + h / 2
+        k = K[i].clone()
+        k[0, 2] = (k[0, 2] - start_x) / sx
+        k[1, 2] = (k[1, 2] - start_y) / sy
+        k[0, 0] = k[0, 0] / sx
+        k[1, 1] = k[1, 1] / sy
+        Ks.append(k)
+    return torch.cat(imgs), torch.stack(Ks)
+
+
+def _consistent_crop_resize(images, K, x0, y0, w_crop, h_crop, out_hw):
+    """The field's map, restated: output pixel u' samples x0 + u'·w_crop/W_out (border), K cropped at x0 and scaled."""
+    b, _, h, w = images.shape
+    h_out, w_out = out_hw
+    imgs, Ks = [], []
+    for i in range(b):
+        xs = float(x0[i]) + torch.arange(w_out, dtype=torch.float64) * float(w_crop[i]) / w_out
+        ys = float(y0[i]) + torch.arange(h_out, dtype=torch.float64) * float(h_crop[i]) / h_out
+        gy, gx = torch.meshgrid(ys / (h - 1) * 2 - 1, xs / (w - 1) * 2 - 1, indexing="ij")
+        grid = torch.stack([gx, gy], dim=-1).unsqueeze(0).to(images.dtype)
+        imgs.append(F.grid_sample(images[i : i + 1], grid, mode="bilinear", padding_mode="border", align_corners=True))
+        k = K[i].clone()
+        k[0, 2] -= float(x0[i])
+        k[1, 2] -= float(y0[i])
+        k[0] *= w_out / float(w_crop[i])
+        k[1] *= h_out / float(h_crop[i])
+        Ks.append(k)
+    return torch.cat(imgs), torch.stack(Ks)
+
+
+def _one_draw(geometry_name, b=3, h=30, w=52, out_hw=(16, 28), seed=11):
+    g = torch.Generator().manual_seed(0)
+    batch = {k: torch.rand(b, 3, h, w, generator=g, dtype=torch.float64) for k in KEYS}
+    batch["K_l"] = _K(b, 40.0, 25.5, 14.5)
+    batch["K_r"] = _K(b, 40.0, 24.0, 14.5)
+    kwargs = dict(output_size=out_hw, scale_range=(0.8, 0.95), max_translation=0.2, photometric_prob=0.0)
+    aug = SceneFlowAugmentation(geometry=geometry_name, **kwargs)
+    out = aug(batch, generator=torch.Generator().manual_seed(seed))
+    # the draw itself (s, t) is the same for both geometries: read it from the consistent parameters
+    p = SceneFlowAugmentation(**kwargs).sample_params(b, h, w, torch.Generator().manual_seed(seed))
+    t_x = p.offset[:, 0] - (w - p.crop_size[:, 1]) / 2
+    t_y = p.offset[:, 1] - (h - p.crop_size[:, 0]) / 2
+    return batch, out, p, t_x, t_y
+
+
+def test_release_geometry_matches_the_release_grid():
+    batch, out, p, t_x, t_y = _one_draw("release")
+    for img_key, K_key in (("l1", "K_l"), ("l2", "K_l"), ("r1", "K_r"), ("r2", "K_r")):
+        ref_img, ref_K = _release_crop_resize(batch[img_key], batch[K_key], p.scale, t_x, t_y, (16, 28))
+        torch.testing.assert_close(out[img_key], ref_img, atol=1e-12, rtol=0)
+        torch.testing.assert_close(out[K_key], ref_K, atol=1e-12, rtol=0)
+    # its images lag the intrinsics' claim by u/W source px: 0 at the left edge, ~1 px at the right
+    u = torch.arange(28, dtype=torch.float64)
+    claim = out["aug_offset"][:, :1] + u / out["aug_resize"][:, :1]
+    params = SceneFlowAugmentation(output_size=(16, 28), scale_range=(0.8, 0.95), max_translation=0.2,
+                                   geometry="release").sample_params(3, 30, 52, torch.Generator().manual_seed(11))
+    shown = params.image_offset[:, :1] + u / params.image_resize[:, :1]
+    lag = claim - shown
+    torch.testing.assert_close(lag, claim / 52)
+    assert 0 < float(lag.min()) < 0.2 and 0.8 < float(lag.max()) < 1.0
+
+
+def test_default_geometry_is_the_consistent_map():
+    batch, out, p, _, _ = _one_draw("consistent")
+    default = SceneFlowAugmentation(output_size=(16, 28), scale_range=(0.8, 0.95), max_translation=0.2,
+                                    photometric_prob=0.0)
+    assert default.geometry == "consistent"
+    again = default(batch, generator=torch.Generator().manual_seed(11))
+    for img_key, K_key in (("l1", "K_l"), ("r2", "K_r")):
+        ref_img, ref_K = _consistent_crop_resize(batch[img_key], batch[K_key], p.offset[:, 0], p.offset[:, 1],
+                                                 p.crop_size[:, 1], p.crop_size[:, 0], (16, 28))
+        torch.testing.assert_close(out[img_key], ref_img, atol=1e-12, rtol=0)
+        torch.testing.assert_close(out[K_key], ref_K, atol=1e-12, rtol=0)
+        assert torch.equal(again[img_key], out[img_key]) and torch.equal(again[K_key], out[K_key])
+    release = _one_draw("release")[1]
+    assert (release["K_l"][:, 0, 2] - out["K_l"][:, 0, 2]).abs().min() > 0.4  # the two really differ
+
+
+def test_release_geometry_arguments():
+    with pytest.raises(ValueError, match="geometry"):
+        SceneFlowAugmentation(geometry="exact")
+    with pytest.raises(ValueError, match="exact_corners"):
+        SceneFlowAugmentation(geometry="release", exact_corners=True)

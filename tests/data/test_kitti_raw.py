@@ -128,6 +128,23 @@ def test_flip_swaps_views_and_mirrors_intrinsics(raw_tree):
         assert item["K_l"][1, 2].item() == pytest.approx(plain["K_r"][1, 2].item())
 
 
+def test_flip_convention_release(raw_tree):
+    """The release's dataset flip (kitti_raw_monosf.py: k[0, 2] = ww - k[0, 2]); images and crop unchanged."""
+    ds = _make(raw_tree, flip_prob=1.0, seed=1, flip_convention="release")
+    ds_pixel = _make(raw_tree, flip_prob=1.0, seed=1)
+    ds_plain = _make(raw_tree, flip_prob=0.0, seed=1)
+    assert ds_pixel.flip_convention == "pixel" and "flip_convention='release'" in repr(ds)
+    for idx in range(2):
+        item, pixel, plain = ds[idx], ds_pixel[idx], ds_plain[idx]
+        for key in ("l1", "l2", "r1", "r2", "crop_offset"):
+            assert torch.equal(item[key], pixel[key])
+        assert item["K_l"][0, 2].item() == pytest.approx(32 - plain["K_r"][0, 2].item())
+        assert item["K_r"][0, 2].item() == pytest.approx(32 - plain["K_l"][0, 2].item())
+        assert torch.equal(item["K_l"][1:], plain["K_r"][1:]) and item["K_l"][0, 0] == plain["K_r"][0, 0]
+    with pytest.raises(ValueError, match="flip_convention must be one of pixel, release"):
+        _make(raw_tree, flip_convention="ww")
+
+
 def test_deterministic_by_seed_epoch_index(raw_tree):
     a = _make(raw_tree, seed=7)
     b = _make(raw_tree, seed=7)

@@ -172,6 +172,25 @@ def test_passes_flip_the_right_views_and_run_them_without_grad(fake_model, plane
     assert all(d.requires_grad for d in fwd.disp + bwd.disp + fwd.sf + bwd.sf)
 
 
+def test_flip_convention_of_the_right_view_passes(fake_model, plane_scene):
+    """``flip_convention="release"`` gives the flipped right pass the release's K (input_k_r1_flip_aug: W - c_x)."""
+    s = plane_scene
+    images = StereoImages(s.img_l1.float(), s.img_l2.float(), s.img_r1.float(), s.img_r2.float())
+    K_r = s.K.float().clone()
+    K_r[:, 0, 2] += 1.5
+    run_selfsup_passes(fake_model, images, s.K.float(), K_r, flip_convention="release")
+    release = K_r.clone()
+    release[:, 0, 2] = images.width - K_r[:, 0, 2]
+    assert torch.equal(fake_model.calls[-1]["K"], release)
+    assert torch.equal(fake_model.calls[0]["K"], s.K.float())  # the left passes are not flipped
+    run_selfsup_passes(fake_model, images, s.K.float(), K_r)
+    default = K_r.clone()
+    default[:, 0, 2] = images.width - 1 - K_r[:, 0, 2]
+    assert torch.equal(fake_model.calls[-1]["K"], default)
+    with pytest.raises(ValueError, match="flip_convention must be one of pixel, release"):
+        run_selfsup_passes(fake_model, images, s.K.float(), K_r, flip_convention="W")
+
+
 def test_gradients_reach_the_model_only_through_the_left_passes(fake_model, plane_scene):
     s = plane_scene
     images = StereoImages(s.img_l1.float(), s.img_l2.float(), s.img_r1.float(), s.img_r2.float())

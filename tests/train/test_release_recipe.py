@@ -33,6 +33,8 @@ EXPECTED_DIFFERENCES = {
     "loss.out_of_image": ("exclude", "zero"),
     "loss.splat_rule": ("per_tap", "release"),
     "passes": ("batched", "per_direction"),
+    "flip_convention": ("pixel", "release"),
+    "augmentation.geometry": ("consistent", "release"),
     "ddp_find_unused_parameters": (False, True),
     "data.image_ext": ("auto", "jpg"),
     "data.split_file": ("train_files.txt", "kitti_train.txt"),
@@ -74,7 +76,8 @@ def test_release_recipe_settings():
     a = cfg.augmentation
     assert (a.output_size, a.scale_range, a.max_translation, a.photometric_prob) == ((256, 832), (0.93, 1.0), 0.07, 0.5)
     assert (a.gamma_range, a.brightness_range, a.color_range) == ((0.8, 1.2), (0.5, 2.0), (0.8, 1.2))
-    assert not a.photometric_per_sample and not a.exact_corners
+    assert not a.photometric_per_sample and not a.exact_corners and a.geometry == "release"
+    assert cfg.flip_convention == "release"
     assert cfg.data.crop_size == (370, 1224) and cfg.data.flip_prob == 0.5 and cfg.data.image_ext == "jpg"
     again = TrainConfig.from_yaml(_write(cfg))
     assert again == cfg
@@ -131,6 +134,7 @@ def test_release_recipe_trains_on_synthetic_raw(synthetic_root, tmp_path, capsys
     assert [r["step"] for r in records if r["kind"] == "val"] == [2]
     saved = load_train_config(out / "config.yaml")
     assert saved.loss.splat_rule == "release" and saved.passes == "per_direction"
+    assert saved.flip_convention == "release" and saved.augmentation.geometry == "release"
     model = load_weights(out / "weights")
     release = load_config("release")
     for field in ("disp_init_grad", "mask_init", "upsample_padding", "first_lookup_raw_logit"):
