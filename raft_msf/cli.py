@@ -128,10 +128,14 @@ def _image_pairs(inputs: List[str]) -> List[tuple]:
 
 
 def _compiled_if(model, compile_model: bool):
-    """``torch.compile(model)`` (inductor, default options: its freezing option gave wrong flow,
-    benchmarks/README.md) when asked, else the model. The first call per input size compiles."""
+    """The model as inference runs it, in eval mode: ``torch.compile(model)`` (inductor, default
+    options: its freezing option gave wrong flow, benchmarks/README.md) when asked (the first call
+    per input size compiles), else its frozen snapshot :func:`raft_msf.model.optimize` (made once)."""
+    model.eval()
     if not compile_model:
-        return model
+        from .model import optimize
+
+        return optimize(model)
     import torch
 
     return torch.compile(model)
@@ -161,7 +165,8 @@ def cmd_infer(args: argparse.Namespace) -> int:
         if K is None:
             K = _intrinsics_from_args(args, (image1.shape[1], image1.shape[0]))
         start = time.perf_counter()
-        pred = predict(model, image1, image2, K, size=tuple(args.size), flip_postprocess=args.flip_pp)
+        pred = predict(model, image1, image2, K, size=tuple(args.size), flip_postprocess=args.flip_pp,
+                       flip_convention=args.flip_convention)
         elapsed = time.perf_counter() - start
         stem = path1.stem
         write_disparity_png(out / "disp_0" / f"{stem}.png", pred.disparity_px)
@@ -247,7 +252,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
         return 0
     model, trained = _load_model(args.weights, args.model_config, args.device)
     model = _compiled_if(model, args.compile)
-    kwargs = dict(size=tuple(args.size), iters=args.iters, flip_postprocess=not args.no_flip, device=args.device, **common)
+    kwargs = dict(size=tuple(args.size), iters=args.iters, flip_postprocess=not args.no_flip, device=args.device,
+                  flip_convention=args.flip_convention, **common)
     if args.dataset == "kitti2015":
         evaluate_kitti2015(model, args.root, error_map_dir=args.error_maps, error_map_indices=args.error_map_frames,
                            **kwargs)
@@ -269,8 +275,26 @@ def cmd_submit(args: argparse.Namespace) -> int:
         raise CLIError("--weights is required: a submission from a random network is meaningless")
     zip_path = args.zip if args.zip else None
     summary = write_submission(model, args.root, args.out, zip_path, size=tuple(args.size), iters=args.iters,
-                               flip_postprocess=not args.no_flip, device=args.device)
+                               flip_postprocess=not args.no_flip, device=args.device,
+                               flip_convention=args.flip_convention)
     print(f"wrote {args.out}{' and ' + str(zip_path) if zip_path else ''}: {summary}")
+    return 0
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    from .export import export_onnx
+
+    model, _ = _load_model(args.weights, None, "cpu")
+    model.eval()
+    iters = model.config.iters if args.iters is None else args.iters
+    try:
+        path = export_onnx(model, args.onnx, size=tuple(args.size), iters=iters, opset=args.opset)
+    except ModuleNotFoundError as exc:
+        raise CLIError(str(exc)) from exc
+    h, w = args.size
+    print(f"wrote {path} ({path.stat().st_size / 2**20:.1f} MiB, opset {args.opset}): inputs image1, image2 "
+          f"(B, 3, {h}, {w}) RGB in [0, 1] and K (B, 3, 3); outputs disparity, scene_flow, optical_flow of the "
+          f"final iteration; fixed {h}x{w} and {iters} iterations, dynamic batch B")
     return 0
 
 
@@ -341,6 +365,14 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
 
 
 # ---- parser ------------------------------------------------------------------------------------
+def _add_flip_convention(p: argparse.ArgumentParser) -> None:
+    from .geometry import FLIP_CONVENTIONS
+
+    p.add_argument("--flip-convention", choices=FLIP_CONVENTIONS, default="pixel",
+                   help="principal point of the flipped pass of the flip post-processing: W-1-c_x "
+                        "(pixel, the exact mirror; default) or W-c_x (release, the authors' code)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="raft-msf", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -355,6 +387,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="infer_out", help="output folder (default: infer_out)")
     p.add_argument("--size", type=int, nargs=2, default=(256, 832), metavar=("H", "W"), help="network input size")
     p.add_argument("--flip-pp", action="store_true", help="flip post-processing (2x the time)")
+    _add_flip_convention(p)
     p.add_argument("--compile", action="store_true",
                    help="torch.compile the model: the first pair compiles (about 1-2 min on 2 CPU cores), "
                         "later pairs of the same size run faster; for sequence folders")
@@ -387,6 +420,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--size", type=int, nargs=2, default=(256, 832), metavar=("H", "W"), help="network input size")
     p.add_argument("--iters", type=int, help="recurrent iterations (default: the model's)")
     p.add_argument("--no-flip", action="store_true", help="no flip post-processing")
+    _add_flip_convention(p)
     p.add_argument("--json", help="write the figures to this JSON file")
     p.add_argument("--csv", help="write per-image figures to this CSV file")
     p.add_argument("--error-maps", help="folder for KITTI-style error maps")
@@ -406,9 +440,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--size", type=int, nargs=2, default=(256, 832), metavar=("H", "W"), help="network input size")
     p.add_argument("--iters", type=int, help="recurrent iterations (default: the model's)")
     p.add_argument("--no-flip", action="store_true", help="no flip post-processing")
+    _add_flip_convention(p)
     p.add_argument("--threads", type=int, help="torch threads")
     p.add_argument("--device", default="cpu", help="torch device (default: cpu)")
     p.set_defaults(func=cmd_submit)
+
+    from .export import DEFAULT_OPSET, DEFAULT_SIZE, MAX_OPSET, MIN_OPSET
+
+    p = sub.add_parser("export", help="write the network as an ONNX graph of standard operators "
+                                      "(ONNX Runtime, OpenVINO, ...)")
+    p.add_argument("--weights", required=True, help="weights directory or .safetensors file")
+    p.add_argument("--onnx", required=True, help="the .onnx file to write")
+    p.add_argument("--size", type=int, nargs=2, default=DEFAULT_SIZE, metavar=("H", "W"),
+                   help=f"network input size, fixed in the graph (default: {DEFAULT_SIZE[0]} {DEFAULT_SIZE[1]})")
+    p.add_argument("--iters", type=int, help="recurrent iterations, unrolled into the graph (default: the model's)")
+    p.add_argument("--opset", type=int, default=DEFAULT_OPSET,
+                   help=f"ONNX opset, {MIN_OPSET} to {MAX_OPSET} (default: {DEFAULT_OPSET})")
+    p.set_defaults(func=cmd_export)
 
     p = sub.add_parser("diagnose", help="flow-learning experiments on labelled pairs (direct optimisation, overfitting)")
     p.add_argument("experiment", choices=("direct", "overfit"),

@@ -230,7 +230,8 @@ class RAFTMSF(nn.Module):
         with record_function("raft_msf.encoders"), self._autocast(img1):
             fmaps = self._stage("fnet")(torch.cat([img1, img2], dim=0))
             ctx = self._stage("cnet")(img1)
-        fmap1, fmap2 = fmaps.float().split(b, dim=0)
+        fmaps = fmaps.float()
+        fmap1, fmap2 = fmaps[:b], fmaps[b:]  # slices, not split(b): an ONNX export keeps the batch dynamic
         return self._estimate(fmap1, fmap2, ctx, K, img1.shape[-2:], iters, final_only)
 
     def forward_bidirectional(self, img1: Tensor, img2: Tensor, K: Tensor, K2: Optional[Tensor] = None, *,
@@ -255,7 +256,7 @@ class RAFTMSF(nn.Module):
             fmaps = self._stage("fnet")(torch.cat([img1, img2], dim=0))
             ctx = self._stage("cnet")(torch.cat([img1, img2], dim=0))
         fmaps = fmaps.float()
-        fmap1, fmap2 = fmaps.split(b, dim=0)
+        fmap1, fmap2 = fmaps[:b], fmaps[b:]
         out = self._estimate(fmaps, torch.cat([fmap2, fmap1], dim=0), ctx, torch.cat([K, K2], dim=0),
                              img1.shape[-2:], iters, final_only)
         fwd = SceneFlowOutput(*([t[:b] for t in seq] for seq in (out.disp, out.sf, out.flow)))
