@@ -16,9 +16,12 @@ Method:
     (children included) is reported in ms and as a share of the profiled call, plus
     ``correlation_ms`` = pyramid + lookups. Profiling adds some overhead, so use the shares,
     and the un-profiled median for the total.
-  * Paths: "kernel" is the default float32 dispatch (C++ kernels for CPU tensors, the fused
-    GRU); "bf16" the same with ``mixed_precision=True`` (bf16 channels-last encoders and update
-    block on CPUs with AMX-BF16 / AVX512-BF16, raft_msf.model.bf16); "release" the release's
+  * Paths: "kernel" is the plain RAFTMSF in eval mode (float32, C++ kernels for CPU tensors, the
+    fused GRU); "snapshot" its frozen inference snapshot ``raft_msf.model.optimize(model)`` (folded
+    batch norms, oneDNN-packed 1/8-resolution stages, channels-last encoders image by image) and
+    "snapshot_final" the same with ``final_only=True``: what ``predict`` / ``raft-msf infer`` run;
+    "bf16" the snapshot of the same weights with ``mixed_precision=True`` (bf16 channels-last stages
+    on CPUs with AMX-BF16 / AVX512-BF16, raft_msf.model.bf16; elsewhere the model's bf16 autocast); "release" the release's
     formulation (benchmarks/release.py: RAFT's grid_sample CorrBlock, pure-torch warps, RAFT's
     GRU, float32, contiguous); "reference" forces raft_msf.ops.reference_mode() only;
     "final" the kernel path with ``final_only=True`` (what ``raft_msf.inference.predict`` runs: the
@@ -30,7 +33,11 @@ Method:
     default options; opt-in, as its first call compiles for a minute or more: ``compile_s``
     is that call's time, and the peak RSS includes compilation; record_function labels vanish
     in the compiled graph, so no split). ``--interleave`` takes it too: its first call there is
-    the warm-up and the compilation (``compile_and_first_call_s``).
+    the warm-up and the compilation (``compile_and_first_call_s``). "onnxruntime" and "openvino"
+    (``--interleave`` only) run the model exported by :func:`raft_msf.export.export_onnx` (once
+    per size, in the same process: ``onnx.export_s``) in ONNX Runtime / OpenVINO (CPU, float32,
+    as many threads as torch): the final iteration only, so their like-for-like baseline is
+    "final" (``vs_final``: a ratio per round, final's time over theirs).
     ``registered_ops`` lists the torch.ops.raft_msf operators found.
   * Before timing, the kernel and bf16 cases run one release-formulation call in the same
     process and record the final full-resolution flow's mean end-point difference to it
@@ -50,6 +57,9 @@ Usage:
                                                 # noisier host: per size one process calls the
                                                 # paths in turn (order rotated), 7 rounds, a ratio
                                                 # per round from calls seconds apart, the median
+  python benchmarks/model_runtime.py --sizes 256x832 --interleave 5 --paths final release onnxruntime openvino
+                                                # the exported ONNX graph in ONNX Runtime and
+                                                # OpenVINO beside the eager paths
 Writes benchmarks/results/model_runtime.json (or --out) atomically.
 """
 
@@ -76,6 +86,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 #: The kernel path's final flow must match the release formulation's to this mean end-point
 #: difference, relative to the mean flow magnitude (float32 reassociation over 10 updates).
 KERNEL_CHECK_RTOL = 1e-3
+#: Paths that run the frozen snapshot raft_msf.model.optimize(model) ("bf16": of the mixed-precision model).
+SNAPSHOT_PATHS = ("snapshot", "snapshot_final", "bf16")
+#: Paths that upsample the final iteration only.
+FINAL_ONLY_PATHS = ("final", "release_final", "snapshot_final")
+#: Paths that run the exported ONNX graph (raft_msf.export), each named by its runtime (raft_msf.export.RUNTIMES).
+ONNX_PATHS = ("onnxruntime", "openvino")
+#: The eager path that computes what the ONNX graph computes (the final iteration only).
+ONNX_BASELINE = "final"
 
 
 def _rss_mib() -> float:
@@ -99,7 +117,7 @@ def _case(args: Dict, queue) -> None:
     import torch
 
     import raft_msf
-    from raft_msf.model import RAFTMSF, RAFTMSFConfig, load_config
+    from raft_msf.model import RAFTMSF, RAFTMSFConfig, load_config, optimize
     from release import release_formulation
 
     if args["threads"]:
@@ -116,8 +134,10 @@ def _case(args: Dict, queue) -> None:
     else:
         mode = raft_msf.ops.reference_mode(args["path"] == "reference")
     run = torch.compile(model, fullgraph=True) if args["path"] == "compiled" else model
+    if args["path"] in SNAPSHOT_PATHS:
+        run = optimize(model)
 
-    def call(module=run, final_only=args["path"] in ("final", "release_final")):
+    def call(module=run, final_only=args["path"] in FINAL_ONLY_PATHS):
         with torch.no_grad() if args["path"] == "compiled" else torch.inference_mode():
             return module(img1, img2, K, iters=args["iters"], final_only=final_only)
 
@@ -127,7 +147,7 @@ def _case(args: Dict, queue) -> None:
         t0 = time.perf_counter()
         call()
         compile_s = time.perf_counter() - t0
-    if args["path"] in ("kernel", "final", "bf16", "compiled"):
+    if args["path"] in ("kernel", "final", "compiled") + SNAPSHOT_PATHS:
         reference = model
         if args["path"] == "bf16":  # the float32 release: a float32 model with the same weights
             reference = RAFTMSF.from_config(load_config(args["config"])).eval()
@@ -195,7 +215,7 @@ def _interleaved_case(args: Dict, queue) -> None:
     import torch
 
     import raft_msf
-    from raft_msf.model import RAFTMSF, RAFTMSFConfig, load_config
+    from raft_msf.model import RAFTMSF, RAFTMSFConfig, load_config, optimize
     from release import release_formulation
 
     if args["threads"]:
@@ -204,21 +224,31 @@ def _interleaved_case(args: Dict, queue) -> None:
     cfg = load_config(args["config"])
     model = RAFTMSF.from_config(cfg).eval()
     models = {}
-    if "bf16" in args["paths"]:  # the same weights, mixed_precision on
-        models["bf16"] = RAFTMSF.from_config(RAFTMSFConfig.from_dict({**cfg.to_dict(), "mixed_precision": True})).eval()
-        models["bf16"].load_state_dict(model.state_dict())
+    if "bf16" in args["paths"]:  # the same weights, mixed_precision on: its snapshot
+        mixed = RAFTMSF.from_config(RAFTMSFConfig.from_dict({**cfg.to_dict(), "mixed_precision": True})).eval()
+        mixed.load_state_dict(model.state_dict())
+        models["bf16"] = optimize(mixed)
+    if any(path in args["paths"] for path in ("snapshot", "snapshot_final")):
+        models["snapshot"] = models["snapshot_final"] = optimize(model)
     if "compiled" in args["paths"]:
         models["compiled"] = torch.compile(model, fullgraph=True)
     h, w = args["size"]
     img1, img2, K = _inputs(h, w)
     modes = {"release": release_formulation, "release_final": release_formulation,
              "reference": lambda: raft_msf.ops.reference_mode(True)}
+    onnx_info = None
+    onnx_paths = [path for path in args["paths"] if path in ONNX_PATHS]
+    if onnx_paths:
+        onnx_calls, onnx_info = _onnx_callables(model, (h, w), args["iters"], onnx_paths)
+        models.update(onnx_calls)
 
     def call(path):
+        if path in ONNX_PATHS:
+            return models[path](img1, img2, K)
         grad_mode = torch.no_grad() if path == "compiled" else torch.inference_mode()  # as the per-process mode
         with modes.get(path, contextlib.nullcontext)(), grad_mode:
             return models.get(path, model)(img1, img2, K, iters=args["iters"],
-                                           final_only=path in ("final", "release_final"))
+                                           final_only=path in FINAL_ONLY_PATHS)
 
     want = call("release").flow[-1]
     checks = {}
@@ -246,6 +276,17 @@ def _interleaved_case(args: Dict, queue) -> None:
     if "final" in times and "release_final" in times:
         per_round = [round(r / t, 3) for r, t in zip(times["release_final"], times["final"])]
         like_for_like = {"ratio_per_round": per_round, "speedup": round(statistics.median(per_round), 3)}
+    vs_plain = {}  # the snapshot vs the plain model, the same computation (per-round ratios)
+    for snap, plain in (("snapshot", "kernel"), ("snapshot_final", "final")):
+        if snap in times and plain in times:
+            per_round = [round(p / t, 3) for p, t in zip(times[plain], times[snap])]
+            vs_plain[snap] = {"vs": plain, "ratio_per_round": per_round, "speedup": round(statistics.median(per_round), 3)}
+    vs_final = None  # the ONNX paths vs the eager call of the same computation
+    if ONNX_BASELINE in times and onnx_paths:
+        vs_final = {}
+        for path in onnx_paths:
+            per_round = [round(f / t, 3) for f, t in zip(times[ONNX_BASELINE], times[path])]
+            vs_final[path] = {"ratio_per_round": per_round, "speedup": round(statistics.median(per_round), 3)}
     queue.put({
         "size": [h, w], "iters": args["iters"], "interleaved_rounds": args["interleave"],
         "times_s": {p: [round(t, 4) for t in v] for p, v in times.items()},
@@ -254,8 +295,41 @@ def _interleaved_case(args: Dict, queue) -> None:
         "speedup_vs_release": {p: round(statistics.median(v), 3) for p, v in ratios.items()},
         "threads": torch.get_num_threads(), "clock": "process_cpu" if args["cpu_time"] else "wall",
         "check_vs_release": checks, "compile_and_first_call_s": compile_s,
-        "final_vs_release_final": like_for_like,
+        "final_vs_release_final": like_for_like, "onnx": onnx_info, "vs_final": vs_final,
+        "snapshot_vs_plain": vs_plain or None,
     })
+
+
+def _onnx_callables(model, size, iters: int, paths: List[str]):
+    """Export ``model`` once (raft_msf.export) and load it in each runtime of ``paths``.
+
+    Returns ({path: callable (img1, img2, K) -> SceneFlowOutput of the final iteration}, the export's
+    figures and the runtimes' versions). The runtimes get torch's thread count.
+    """
+    import importlib.metadata
+    import tempfile
+
+    import torch
+
+    from raft_msf.export import DEFAULT_OPSET, OnnxModel, export_onnx
+    from raft_msf.model import SceneFlowOutput
+
+    calls = {}
+    with tempfile.TemporaryDirectory() as folder:
+        t0 = time.perf_counter()
+        path = export_onnx(model, Path(folder) / "model.onnx", size=size, iters=iters, opset=DEFAULT_OPSET)
+        info = {"export_s": round(time.perf_counter() - t0, 1), "opset": DEFAULT_OPSET,
+                "file_mib": round(path.stat().st_size / 2**20, 1), "threads": torch.get_num_threads(),
+                "versions": {runtime: importlib.metadata.version(runtime) for runtime in paths}}
+        for runtime in paths:  # each loads the file now: the folder may go afterwards
+            runner = OnnxModel(path, runtime, threads=torch.get_num_threads())
+
+            def call(img1, img2, K, runner=runner):
+                disp, sf, flow = (torch.from_numpy(x) for x in runner(img1, img2, K))
+                return SceneFlowOutput([disp], [sf], [flow])
+
+            calls[runtime] = call
+    return calls, info
 
 
 def _case_or_error(args: Dict, queue) -> None:
@@ -274,7 +348,7 @@ def _run_case(args: Dict) -> Dict:
     result = queue.get()
     proc.join()
     if "error" in result:
-        raise RuntimeError(f"case {args['size']} {args['path']} failed: {result['error']}")
+        raise RuntimeError(f"case {args['size']} {args.get('path') or ' '.join(args['paths'])} failed: {result['error']}")
     return result
 
 
@@ -323,7 +397,8 @@ def main(argv: List[str] = None) -> int:
     parser.add_argument("--cpu-time", action="store_true", help="time with process CPU time (needs --threads 1)")
     parser.add_argument("--config", default="raft_msf", help="model preset name or config file")
     parser.add_argument("--paths", nargs="+", default=["kernel", "bf16", "release"],
-                        choices=["kernel", "final", "bf16", "release", "release_final", "reference", "compiled"])
+                        choices=["kernel", "final", *SNAPSHOT_PATHS, "release", "release_final", "reference", "compiled",
+                                 *ONNX_PATHS])
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "model_runtime.json")
     args = parser.parse_args(argv)
     import common  # noqa: F401  (its import marks the run's start for the steal share in the metadata)
@@ -338,6 +413,9 @@ def main(argv: List[str] = None) -> int:
         parser.error(f"--interleave must be >= 0, got {args.interleave}")
     if args.interleave and "release" not in args.paths:
         parser.error("--interleave needs the release path")
+    if not args.interleave and any(path in ONNX_PATHS for path in args.paths):
+        parser.error(f"the {' and '.join(ONNX_PATHS)} paths need --interleave (one process exports the model and "
+                     "calls every path in turn)")
     sizes = [tuple(int(v) for v in s.lower().split("x")) for s in args.sizes]
     if args.interleave:
         return _main_interleaved(args, sizes)
@@ -358,7 +436,7 @@ def main(argv: List[str] = None) -> int:
                       f"{split}  ({r['threads']} threads)"
                       + (f"  check {r['check_vs_release']}" if r["check_vs_release"] else ""), flush=True)
             by_path = {r["path"]: r["median_s"] for r in results if tuple(r["size"]) == tuple(size) and r["round"] == rnd}
-            for path in ("kernel", "final", "bf16", "compiled"):
+            for path in ("kernel", "final", "compiled") + SNAPSHOT_PATHS:
                 if path in by_path and "release" in by_path:
                     ratio = by_path["release"] / by_path[path]
                     per_round.setdefault((tuple(size), path), []).append(round(ratio, 3))
@@ -408,6 +486,13 @@ def _main_interleaved(args, sizes) -> int:
             print(f"{size[0]}x{size[1]} final vs release formulation, both upsampling only at the end: "
                   f"median {like['speedup']:.2f}x over {args.interleave} interleaved rounds {like['ratio_per_round']}  "
                   f"(median {r['median_s']['final']:.3f} s vs {r['median_s']['release_final']:.3f} s)", flush=True)
+        for path, entry in (r["vs_final"] or {}).items():
+            ratios.append({"size": list(size), "path": path, "baseline": ONNX_BASELINE,
+                           "speedup": entry["speedup"], "per_round": entry["ratio_per_round"]})
+            print(f"{size[0]}x{size[1]} {path} vs eager {ONNX_BASELINE} (both the final iteration only): "
+                  f"median {entry['speedup']:.2f}x over {args.interleave} interleaved rounds {entry['ratio_per_round']}  "
+                  f"(median {r['median_s'][path]:.3f} s vs {r['median_s'][ONNX_BASELINE]:.3f} s; "
+                  f"export {r['onnx']['export_s']} s, {r['onnx']['versions'][path]})", flush=True)
     report = {"benchmark": "model_runtime", "mode": "interleaved", "config": args.config, "quick": args.quick,
               "metadata": _metadata(), "results": results, "ratios": ratios}
     _write_report(args.out, report)

@@ -6,8 +6,8 @@ the pure-torch warps (raft_msf.ops.reference_mode) and RAFT's SepConvGRU (separa
 convs over [h, context, motion] in every iteration, (1 - z) h + z q), RAFT's convex upsampling
 (a broadcast product summed over the 9 neighbours, one call for the disparity and one for the
 scene flow), the losses' point norms as ``Tensor.norm(p=2, dim=1)`` and SSIM's 3x3 means as
-``avg_pool2d(3, stride=1)`` (Self-Mono-SF), float32, contiguous (the encoders too: RAFTMSF's
-channels-last inference is switched off). Everything else (encoders, heads, the rest of the
+``avg_pool2d(3, stride=1)`` (Self-Mono-SF), float32, contiguous (the plain RAFTMSF: its
+channels-last formulation is the optimize() snapshot's only). Everything else (encoders, heads, the rest of the
 loss) is the same module code on both sides.
 """
 
@@ -112,6 +112,5 @@ def release_formulation() -> Iterator[None]:
             mock.patch.object(raft_msf_model, "convex_upsample", release_upsample), \
             mock.patch.object(raft_msf_model, "reference_convex_upsample", release_upsample), \
             mock.patch.object(scene_flow_loss_module, "channel_norm", release_norm), \
-            mock.patch.object(photometric_loss_module, "box_mean3", release_box_mean3), \
-            mock.patch.object(raft_msf_model.RAFTMSF, "_channels_last", lambda self, like: False):
+            mock.patch.object(photometric_loss_module, "box_mean3", release_box_mean3):
         yield
