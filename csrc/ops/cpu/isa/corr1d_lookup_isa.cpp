@@ -3,7 +3,10 @@
 //
 // Per query and level, with the window's lattice v[i] = row[x0 + i] (i = 0..K, zero outside
 // the row): out[a] = (1 - fx) v[a] + fx v[a + 1], as vectors along a (masked loads at borders:
-// points outside the row are never read).
+// points outside the row are never read). Where K >= kLanes the taps are blocks of kLanes whose
+// last one ends at tap K - 1 (overlapping the one before, same values written twice), so every
+// load of an interior window and every store is full-width: AVX2's masked store is microcoded
+// on AMD Zen (corr_lookup_isa.cpp).
 #include <cstdint>
 #include <cstring>
 #include <new>
@@ -25,7 +28,7 @@ constexpr int kLanes = Vec::kLanes;
 
 // Lanes k < n of the lattice points i0 + k (each in [lo, hi) read from p[i0 + k], else 0).
 inline Vec lattice_load(const float* p, int64_t i0, int n, int64_t lo, int64_t hi, bool interior) {
-  if (interior) return Vec::load(p + i0, n);
+  if (interior) return n == kLanes ? Vec::loadu(p + i0) : Vec::load(p + i0, n);
   const int a = static_cast<int>(max64(0, lo - i0)), b = static_cast<int>(min64(n, hi - i0));
   return a < b ? Vec::load_range(p + i0, a, b) : Vec::zero();
 }
@@ -44,10 +47,16 @@ inline void window_forward(const float* row, int64_t w, float x, int64_t r, floa
   const int64_t lo = max64(0, -x0), hi = min64(K1, w - x0);  // lattice points inside the row
   const bool interior = x0 >= 0 && x0 + K1 <= w;
   const float* p = row + x0;  // only points in [lo, hi) are dereferenced
-  for (int64_t a0 = 0; a0 < K; a0 += kLanes) {
-    const int n = static_cast<int>(min64(kLanes, K - a0));
+  const int n = static_cast<int>(min64(kLanes, K));
+  for (int64_t a = 0; a < K; a += kLanes) {
+    const int64_t a0 = min64(a, max64(0, K - kLanes));  // the last block ends at tap K - 1
     const Vec v0 = lattice_load(p, a0, n, lo, hi, interior), v1 = lattice_load(p, a0 + 1, n, lo, hi, interior);
-    fmadd(v1, w1, v0 * w0).store(dst + a0, n);
+    const Vec out = fmadd(v1, w1, v0 * w0);
+    if (n == kLanes) {
+      out.storeu(dst + a0);
+    } else {
+      out.store(dst + a0, n);
+    }
   }
 }
 

@@ -10,6 +10,14 @@
 //   lattice gradient row j: (1 - fy) X_j + fy X_{j-1},  X_b[i] = (1 - fx) G[i][b] + fx G[i-1][b]
 // (G zero outside [0, K)^2). Lattice points outside the map read as zero and receive no
 // gradient (masked loads and stores at borders).
+//
+// Full-width stores wherever the values allow them: AVX2's masked store (vmaskmovps to memory)
+// is microcoded on AMD Zen, many times a plain store (issue 29: on the AVX2-only AMD EPYC host
+// it took half the lookup's time, benchmarks/README.md). Where K >= kLanes a row's K taps are blocks of kLanes starting at
+// 0, kLanes, ... and the last block ends at K (it overlaps the one before and writes the same
+// values again), so no store in the forward and no lattice store of an interior window in the
+// backward is masked. A border window's loads are masked to the points inside the map, with
+// each block's masks fixed before its rows are read.
 #include <cstdint>
 #include <cstring>
 #include <new>
@@ -88,10 +96,8 @@ inline Vec lattice_load(const Lattice<const float>& lat, int64_t j, int64_t i0, 
 }
 
 // Writes lanes k < n to the inside lattice points (i0 + k, j).
-template <bool kBorder>
 inline void lattice_store(const Lattice<float>& lat, int64_t j, int64_t i0, int n, Vec v) {
   float* p = lat.origin + j * lat.stride + i0;
-  if (!kBorder) return v.store(p, n);
   if (j < lat.jlo || j >= lat.jhi) return;
   const int lo = static_cast<int>(max64(0, lat.ilo - i0)), hi = static_cast<int>(min64(n, lat.ihi - i0));
   if (lo < hi) v.store_range(p, lo, hi);
@@ -164,18 +170,49 @@ inline Scratch carve(const LookupProblem& p, float* s) {
   return r;
 }
 
-// out rows of one window: rows[b * S + a] = out[a][b] (a < K).
+// Lanes [0, n) from p (n == kLanes: a plain load).
+inline Vec load_lanes(const float* p, int n) { return n == kLanes ? Vec::loadu(p) : Vec::load(p, n); }
+
+// Writes lanes [0, n) to p (n == kLanes: a plain store).
+inline void store_lanes(float* p, int n, Vec v) {
+  if (n == kLanes) {
+    v.storeu(p);
+  } else {
+    v.store(p, n);
+  }
+}
+
+// First tap of the block of kLanes taps that starts at a (a = 0, kLanes, ...; a < K): the last
+// block is moved back to end at tap K - 1, overlapping the one before. 0 when K < kLanes.
+inline int64_t block_start(int64_t a, int64_t K) { return min64(a, max64(0, K - kLanes)); }
+
+inline int clamp_lanes(int64_t v, int n) { return static_cast<int>(min64(n, max64(0, v))); }
+
+// out rows of one window: rows[b * S + a] = out[a][b] (a < K). Each block of taps reads its
+// lattice rows at columns a0 and a0 + 1; at a border only the lanes inside the map, rows
+// outside it read as zero.
 template <bool kBorder>
 inline void window_forward(const Lattice<const float>& lat, const Win& win, int64_t K, float* rows, int64_t S) {
   const Vec wx0 = Vec::set1(1.f - win.fx), wx1 = Vec::set1(win.fx);
   const Vec wy0 = Vec::set1(1.f - win.fy), wy1 = Vec::set1(win.fy);
-  for (int64_t a0 = 0; a0 < K; a0 += kLanes) {
-    const int n = static_cast<int>(min64(kLanes, K - a0));
-    Vec h_prev = fmadd(lattice_load<kBorder>(lat, 0, a0 + 1, n), wx1, lattice_load<kBorder>(lat, 0, a0, n) * wx0);
+  const int n = static_cast<int>(min64(kLanes, K));
+  for (int64_t a = 0; a < K; a += kLanes) {
+    const int64_t a0 = block_start(a, K);
+    // lanes [lo0, hi0) of the load at column a0, [lo1, hi1) of the one at a0 + 1, are in the map
+    const int lo0 = clamp_lanes(lat.ilo - a0, n), hi0 = clamp_lanes(lat.ihi - a0, n);
+    const int lo1 = clamp_lanes(lat.ilo - a0 - 1, n), hi1 = clamp_lanes(lat.ihi - a0 - 1, n);
+    const auto blend_row = [&](int64_t j) {  // H_j at taps a0 ..
+      const float* p = lat.origin + j * lat.stride + a0;
+      if (!kBorder) return fmadd(load_lanes(p + 1, n), wx1, load_lanes(p, n) * wx0);
+      if (j < lat.jlo || j >= lat.jhi) return Vec::zero();
+      const Vec r0 = lo0 < hi0 ? Vec::load_range(p, lo0, hi0) : Vec::zero();
+      const Vec r1 = lo1 < hi1 ? Vec::load_range(p + 1, lo1, hi1) : Vec::zero();
+      return fmadd(r1, wx1, r0 * wx0);
+    };
+    Vec h_prev = blend_row(0);
     for (int64_t j = 1; j <= K; ++j) {
-      const Vec h_cur =
-          fmadd(lattice_load<kBorder>(lat, j, a0 + 1, n), wx1, lattice_load<kBorder>(lat, j, a0, n) * wx0);
-      fmadd(h_cur, wy1, h_prev * wy0).store(rows + (j - 1) * S + a0, n);
+      const Vec h_cur = blend_row(j);
+      store_lanes(rows + (j - 1) * S + a0, n, fmadd(h_cur, wy1, h_prev * wy0));
       h_prev = h_cur;
     }
   }
@@ -207,22 +244,30 @@ inline void window_coords_grad(const Lattice<const float>& lat, const Win& win, 
   gy = sy.sum();
 }
 
-// Lattice gradient of one window, written to the inside points of lat.
+// Lattice gradient of one window, written to the inside points of lat. An interior window
+// with K + 1 >= kLanes is written in full-width blocks (block_start over the K + 1 points).
 template <bool kBorder>
 inline void window_lattice_grad(const Win& win, int64_t K, const float* grows, int64_t KP, const Lattice<float>& lat) {
   const int64_t K1 = K + 1;
   const Vec wx0 = Vec::set1(1.f - win.fx), wx1 = Vec::set1(win.fx);
   const Vec wy0 = Vec::set1(1.f - win.fy), wy1 = Vec::set1(win.fy);
-  for (int64_t i0 = 0; i0 < K1; i0 += kLanes) {
-    const int n = static_cast<int>(min64(kLanes, K1 - i0));
+  const bool full = !kBorder && K1 >= kLanes;
+  for (int64_t i = 0; i < K1; i += kLanes) {
+    const int64_t i0 = full ? block_start(i, K1) : i;
+    const int n = full ? kLanes : static_cast<int>(min64(kLanes, K1 - i0));
     Vec x_prev = Vec::zero();  // X_{j-1}
     for (int64_t j = 0; j <= K; ++j) {
       Vec x_cur = Vec::zero();
       if (j < K) {
         const float* g = grows + j * KP + i0;  // g[1 + k] = G[i0 + k][j], g[k] = G[i0 + k - 1][j]
-        x_cur = fmadd(Vec::load(g, n), wx1, Vec::load(g + 1, n) * wx0);
+        x_cur = fmadd(load_lanes(g, n), wx1, load_lanes(g + 1, n) * wx0);
       }
-      lattice_store<kBorder>(lat, j, i0, n, fmadd(x_prev, wy1, x_cur * wy0));
+      const Vec v = fmadd(x_prev, wy1, x_cur * wy0);
+      if (kBorder) {
+        lattice_store(lat, j, i0, n, v);
+      } else {
+        store_lanes(lat.origin + j * lat.stride + i0, n, v);
+      }
       x_prev = x_cur;
     }
   }

@@ -30,8 +30,14 @@ inline void buffer_to_channels(const float* buf, int64_t QS, int64_t npos, const
       for (int m = 0; m < Vec::kLanes; ++m) r[m] = Vec::loadu(buf + (q0 + m) * QS + blk);
       Vec::transpose(r);
       const int mmax = static_cast<int>(min64(Vec::kLanes, npos - blk));
-      for (int m = 0; m < mmax; ++m)
-        if (chan[blk + m] >= 0) r[m].store(dst + chan[blk + m] * hw1 + q0, n);
+      for (int m = 0; m < mmax; ++m) {
+        if (chan[blk + m] < 0) continue;
+        if (n == Vec::kLanes) {  // a plain store: AVX2's masked store is microcoded on AMD Zen
+          r[m].storeu(dst + chan[blk + m] * hw1 + q0);
+        } else {
+          r[m].store(dst + chan[blk + m] * hw1 + q0, n);
+        }
+      }
     }
   }
 }
