@@ -17,6 +17,7 @@ import torch
 import torch.nn.functional as F
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+import bandwidth  # noqa: E402
 import common  # noqa: E402
 
 import raft_msf  # noqa: E402,F401
@@ -39,6 +40,8 @@ CONFIGS = {
     "1080p": (1, 256, 136, 240, False, False),  # volume 3.97 GiB: on-the-fly only
 }
 LEVELS, RADIUS, ITERS = 4, 4, 10
+#: Stream-bandwidth buffer of --quick: 2x the 32 MiB L3 of this project's host, still DRAM-bound, quick.
+QUICK_STREAM_MIB = 64
 #: Total per-pixel drift (std, level-0 pixels) of the lookup centres over a training step's ITERS lookups.
 DRIFT_PX = 3.0
 
@@ -108,7 +111,7 @@ def training_step(kind, f1, f2, coords_seq):
     return f1.grad, f2.grad
 
 
-def bench_config(name, min_time):
+def bench_config(name, min_time, stream):
     b, c, h, w, allpairs, step = CONFIGS[name]
     res = {"config": {"B": b, "C": c, "H": h, "W": w, "L": LEVELS, "r": RADIUS}}
     f1, f2, coords = make_inputs(b, c, h, w)
@@ -130,6 +133,9 @@ def bench_config(name, min_time):
                     _check(raft_lookup(rp4, coords), corr_lookup(op, coords, RADIUS), f"lookup ({isa})")
                     res[f"lookup_fwd_ours_{isa}"] = common.measure(lambda: corr_lookup(op, coords, RADIUS), min_time)
             _check(corr_lookup_alt(f1, f2, coords, LEVELS, RADIUS), corr_lookup(op, coords, RADIUS), "alt")
+            moved = bandwidth.lookup_bytes_2d([tuple(t.shape[1:]) for t in op], coords, RADIUS)
+            timed = [k for k in res if k.startswith("lookup_fwd_")]
+            res["floor"] = bandwidth.floor_figures(moved, stream, {k: res[k]["median_s"] for k in timed})
         res["alt_fwd_ours"] = common.measure(lambda: corr_lookup_alt(f1, f2, coords, LEVELS, RADIUS), min_time)
     if allpairs:
         levels_g = [p.detach().requires_grad_() for p in op]
@@ -231,6 +237,8 @@ def print_table(results):
                 b = f"{res[base]['median_s'] * 1e3:12.1f}" if base in res else f"{'-':>12s}"
                 r = ratio(res, base, ours)
                 print(f"{label:44s} {b} {res[ours]['median_s'] * 1e3:10.1f} {('%.2fx' % r) if r else '-':>9s}")
+        if "floor" in res:
+            bandwidth.print_floor("lookup fwd", res["floor"])
         for key in ("memory_allpairs", "memory_alt"):
             if key in res:
                 print(f"{key}: peak RSS growth {res[key].get('peak_rss_growth_bytes', 0) / 2**20:.1f} MiB")
@@ -244,6 +252,9 @@ def main():
     parser.add_argument("--out", default=None, help="JSON path (default benchmarks/results/corr_lookup[_quick].json)")
     parser.add_argument("--cpu-time", action="store_true",
                         help="time with process CPU time (needs OMP_NUM_THREADS=1; for a shared machine)")
+    parser.add_argument("--stream-mib", type=int, default=None,
+                        help=f"buffer of the stream-bandwidth measurement (default {bandwidth.STREAM_MIB}, "
+                             f"--quick {QUICK_STREAM_MIB})")
     parser.add_argument("--memory-case", nargs=2, metavar=("CONFIG", "KIND"), help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.memory_case:
@@ -254,9 +265,11 @@ def main():
     names = ["quick"] if args.quick else args.configs.split(",")
     min_time = 0.05 if args.quick else args.min_run_time
     results = {"meta": common.metadata(), "configs": {}}
+    results["meta"]["stream"] = bandwidth.stream_bandwidth(args.stream_mib or (QUICK_STREAM_MIB if args.quick
+                                                                               else bandwidth.STREAM_MIB))
     t0 = time.time()
     for name in names:
-        res = bench_config(name, min_time)
+        res = bench_config(name, min_time, results["meta"]["stream"])
         if name in ("kitti", "quick"):
             res["memory_allpairs"] = measure_memory(name, "allpairs")
             res["memory_alt"] = measure_memory(name, "alt")
@@ -267,7 +280,10 @@ def main():
     common.write_json_atomic(out, results)
     print_table(results)
     meta = results["meta"]
-    print(f"\nCPU {meta['cpu_model']} ({', '.join(meta['isa_flags'])}); default kernel {meta['kernel_isa']}")
+    st = meta["stream"]
+    print(f"\nstream ({st['buffer_mib']} MiB, {st['threads']} threads, medians of {st['reps']}): copy "
+          f"{st['copy_bytes_per_s'] / 1e9:.1f} GB/s, sum {st['sum_bytes_per_s'] / 1e9:.1f} GB/s")
+    print(f"CPU {meta['cpu_model']} ({', '.join(meta['isa_flags'])}); default kernel {meta['kernel_isa']}")
     print(f"clock {meta['clock']}, threads {results['meta']['num_threads']}, load average {results['meta']['load_average']}, "
           f"wall {results['meta']['wall_s']:.0f} s -> {out}")
 

@@ -18,6 +18,7 @@ import torch
 import torch.nn.functional as F
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+import bandwidth  # noqa: E402
 import common  # noqa: E402
 
 import raft_msf  # noqa: E402,F401
@@ -96,6 +97,9 @@ class RaftStereoAlternateCorrBlock1D:
         return torch.cat(out, dim=-1).permute(0, 3, 1, 2).float()
 
 
+#: Stream-bandwidth buffer of --quick: 2x the 32 MiB L3 of this project's host, still DRAM-bound, quick.
+QUICK_STREAM_MIB = 64
+
 CLOCK = "wall"  # or "cpu": process CPU time (all threads), for a machine shared with other jobs
 
 
@@ -144,7 +148,7 @@ def training_step(kind, f1, f2, coords_list):
     return f1.grad, f2.grad
 
 
-def bench_config(name, min_time, with_raft_alt):
+def bench_config(name, min_time, with_raft_alt, stream):
     b, c, h, w, step = CONFIGS[name]
     res = {"config": {"B": b, "C": c, "H": h, "W": w, "L": LEVELS, "r": RADIUS, "iters": ITERS}}
     f1, f2, coords = make_inputs(b, c, h, w)
@@ -157,6 +161,7 @@ def bench_config(name, min_time, with_raft_alt):
         res["build_ours"] = measure(lambda: CorrBlock1D(f1, f2, LEVELS, RADIUS), min_time)
         res["lookup_fwd_raft"] = measure(lambda: theirs(coords), min_time)
         res["lookup_fwd_ours"] = measure(lambda: ours(coords), min_time)
+        moved = bandwidth.lookup_bytes_1d([t.shape[-1] for t in ours.corr_pyramid], coords, RADIUS)
         alt = AlternateCorrBlock1D(f1, f2, LEVELS, RADIUS)
         _check(alt(coords), ours(coords), "alt lookup")
         res["alt_fwd_ours"] = measure(lambda: alt(coords), min_time)
@@ -170,6 +175,9 @@ def bench_config(name, min_time, with_raft_alt):
             torch.set_num_threads(1)
             res["lookup_fwd_ours_1thread"] = measure(lambda: ours(coords), min_time)
             torch.set_num_threads(threads)
+    # (the 1-thread time is against a floor measured with all threads: it is not listed)
+    res["floor"] = bandwidth.floor_figures(moved, stream, {k: res[k]["median_s"] for k in ("lookup_fwd_ours",
+                                                                                          "lookup_fwd_raft")})
     # lookup + backward to the pyramid levels (the volume gradient)
     levels_theirs = [p.detach().requires_grad_() for p in theirs.corr_pyramid[:LEVELS]]
     levels_ours = [p.detach().reshape(p.shape[0], p.shape[-1]).requires_grad_() for p in ours.corr_pyramid]
@@ -270,6 +278,8 @@ def print_table(results):
             iqr_b = 100 * res[base]["iqr_s"] / res[base]["median_s"] if base in res else float("nan")
             print(f"{label:40s} {b} {res[ours]['median_s'] * 1e3:10.1f} {('%.2fx' % r) if r else '-':>9s}"
                   f"  {iqr_o:7.1f}/{iqr_b:<7.1f}")
+        if "floor" in res:
+            bandwidth.print_floor("lookup fwd", res["floor"])
 
 
 def main():
@@ -283,6 +293,9 @@ def main():
                         help="wall: Timer.blocked_autorange; cpu: process CPU time per call (for a shared machine)")
     parser.add_argument("--memory", action="store_true",
                         help="only peak-RSS figures (fresh subprocess per block kind) of the given configs")
+    parser.add_argument("--stream-mib", type=int, default=None,
+                        help=f"buffer of the stream-bandwidth measurement (default {bandwidth.STREAM_MIB}, "
+                             f"--quick {QUICK_STREAM_MIB})")
     parser.add_argument("--memory-case", nargs=2, metavar=("CONFIG", "KIND"), help=argparse.SUPPRESS)
     parser.add_argument("--out", default=None,
                         help="JSON path (default benchmarks/results/corr_lookup_1d[_quick].json)")
@@ -310,20 +323,27 @@ def main():
     names = ["quick"] if args.quick else args.configs.split(",")
     min_time = 0.05 if args.quick else args.min_run_time
     results = {"meta": common.metadata(), "configs": {}}
+    results["meta"]["stream"] = bandwidth.stream_bandwidth(args.stream_mib or (QUICK_STREAM_MIB if args.quick
+                                                                               else bandwidth.STREAM_MIB))
     results["meta"]["command"] = " ".join([Path(sys.executable).name] + sys.argv)
     results["meta"]["clock"] = CLOCK
     t0 = time.time()
     for name in names:
         # RAFT-Stereo's alt baseline only where it runs in reasonable time (not at full Middlebury)
         with_raft_alt = not (args.no_raft_alt or args.quick) and name != "middlebury"
-        results["configs"][name] = bench_config(name, min_time, with_raft_alt)
+        results["configs"][name] = bench_config(name, min_time, with_raft_alt, results["meta"]["stream"])
     results["meta"]["wall_s"] = time.time() - t0
     results["meta"]["load_average_end"] = __import__("os").getloadavg()
     out = Path(args.out) if args.out else common.ROOT / "benchmarks" / "results" / (
         "corr_lookup_1d_quick.json" if args.quick else "corr_lookup_1d.json")
     common.write_json_atomic(out, results)
     print_table(results)
-    print(f"\nthreads {results['meta']['num_threads']}, load average {results['meta']['load_average']} -> "
+    st = results["meta"]["stream"]
+    print(f"\nstream ({st['buffer_mib']} MiB, {st['threads']} threads, medians of {st['reps']}): copy "
+          f"{st['copy_bytes_per_s'] / 1e9:.1f} GB/s, sum {st['sum_bytes_per_s'] / 1e9:.1f} GB/s; CPU "
+          f"{results['meta']['cpu_model']} ({', '.join(results['meta']['isa_flags'])}), kernel "
+          f"{results['meta']['kernel_isa']}")
+    print(f"threads {results['meta']['num_threads']}, load average {results['meta']['load_average']} -> "
           f"{results['meta']['load_average_end']}, wall {results['meta']['wall_s']:.0f} s -> {out}")
 
 

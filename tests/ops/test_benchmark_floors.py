@@ -1,0 +1,164 @@
+"""The lookup benchmarks' bandwidth floors (benchmarks/bandwidth.py): the bytes counted, the JSON fields.
+
+No timing is asserted: only that the counts match a point-by-point count and that the quick
+runs record the floor's fields with consistent values.
+"""
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+import bandwidth  # noqa: E402
+
+from raft_msf.ops import supported_cpu_capabilities  # noqa: E402
+
+
+def _lines_by_point_2d(level_shapes, coords, radius, itemsize=4):
+    """Distinct cache lines and in-map lattice rows of every window, point by point (plain Python)."""
+    B, _, H1, W1 = coords.shape
+    K1 = 2 * radius + 2
+    lines, rows = 0, 0
+    for l, (h, w) in enumerate(level_shapes):
+        seen = set()
+        for b in range(B):
+            for p in range(H1 * W1):
+                x = float(torch.tensor(coords[b, 0].reshape(-1)[p].item() / 2**l, dtype=torch.float32))
+                y = float(torch.tensor(coords[b, 1].reshape(-1)[p].item() / 2**l, dtype=torch.float32))
+                m = radius + 2
+                if not (-m <= x <= w + m and -m <= y <= h + m):
+                    continue
+                x0, y0 = math.floor(x) - radius, math.floor(y) - radius
+                n = b * H1 * W1 + p
+                for j in range(K1):
+                    pts = [((n * h + y0 + j) * w + x0 + i) * itemsize // 64
+                           for i in range(K1) if 0 <= x0 + i < w and 0 <= y0 + j < h]
+                    seen.update(pts)
+                    rows += bool(pts)
+        lines += len(seen)
+    return lines, rows
+
+
+def _lines_by_point_1d(level_widths, coords, radius, itemsize=4):
+    B, _, H, W1 = coords.shape
+    K1 = 2 * radius + 2
+    lines, rows = 0, 0
+    for l, w in enumerate(level_widths):
+        seen = set()
+        for n, xv in enumerate(coords[:, 0].reshape(-1).tolist()):
+            x = float(torch.tensor(xv / 2**l, dtype=torch.float32))
+            m = radius + 2
+            if not (-m <= x <= w + m):
+                continue
+            x0 = math.floor(x) - radius
+            pts = [(n * w + x0 + i) * itemsize // 64 for i in range(K1) if 0 <= x0 + i < w]
+            seen.update(pts)
+            rows += bool(pts)
+        lines += len(seen)
+    return lines, rows
+
+
+def _coords(B, H, W, spread, seed):
+    g = torch.Generator().manual_seed(seed)
+    ys, xs = torch.meshgrid(torch.arange(H, dtype=torch.float32), torch.arange(W, dtype=torch.float32), indexing="ij")
+    c = torch.stack([xs, ys])[None].repeat(B, 1, 1, 1) + spread * torch.randn(B, 2, H, W, generator=g)
+    c[0, 0, 0, 0] = float("nan")  # inactive
+    c[-1, 1, -1, -1] = 1e6  # far outside: inactive
+    return c
+
+
+@pytest.mark.parametrize("radius", [1, 3])
+def test_lookup_bytes_2d_matches_a_point_by_point_count(radius):
+    """Windows at borders, outside the map, NaN: the distinct lines and rows of every in-map lattice point."""
+    coords = _coords(2, 5, 7, spread=4.0, seed=radius)
+    shapes = [(5, 7), (2, 3), (1, 1)]
+    got = bandwidth.lookup_bytes_2d(shapes, coords, radius)
+    lines, rows = _lines_by_point_2d(shapes, coords, radius)
+    assert (got["lattice_lines"], got["lattice_rows"]) == (lines, rows)
+    assert got["lattice_lines"] <= got["lattice_lines_per_row"] <= 2 * got["lattice_rows"]
+    K = 2 * radius + 1
+    assert got["output_bytes"] == 2 * len(shapes) * K * K * 5 * 7 * 4
+    assert got["bytes_moved"] == 64 * lines + got["output_bytes"] + got["coords_bytes"]
+    assert got["bytes_moved_2_lines_per_row"] == 128 * rows + got["output_bytes"] + got["coords_bytes"]
+
+
+@pytest.mark.parametrize("radius", [1, 4])
+def test_lookup_bytes_1d_matches_a_point_by_point_count(radius):
+    coords = _coords(2, 3, 40, spread=6.0, seed=radius)
+    widths = [40, 20, 10, 5]
+    got = bandwidth.lookup_bytes_1d(widths, coords, radius)
+    assert (got["lattice_lines"], got["lattice_rows"]) == _lines_by_point_1d(widths, coords, radius)
+    assert got["output_bytes"] == 2 * len(widths) * (2 * radius + 1) * 3 * 40 * 4
+
+
+def test_lookup_bytes_rejects_bad_coords():
+    with pytest.raises(ValueError, match="coords must be"):
+        bandwidth.lookup_bytes_2d([(4, 4)], torch.zeros(1, 3, 4, 4), 1)
+    with pytest.raises(ValueError, match="coords must be"):
+        bandwidth.lookup_bytes_1d([4], torch.zeros(2, 4, 4), 1)
+
+
+def test_stream_bandwidth_counts_copy_as_read_plus_write(monkeypatch):
+    """With a clock that advances 1 s per reading, each kernel takes 1 s: copy moves 2x the buffer."""
+    ticks = iter(range(10**6))
+    monkeypatch.setattr(bandwidth.time, "perf_counter", lambda: float(next(ticks)))
+    st = bandwidth.stream_bandwidth(mib=4, reps=3)
+    assert st["copy_bytes_per_s"] == 2 * 4 * 2**20 and st["sum_bytes_per_s"] == 4 * 2**20
+    assert st["stream_bytes_per_s"] == st["copy_bytes_per_s"]
+
+
+def test_stream_bandwidth_fields_and_bad_arguments():
+    st = bandwidth.stream_bandwidth(mib=4, reps=2)
+    assert st["stream_bytes_per_s"] == max(st["copy_bytes_per_s"], st["sum_bytes_per_s"]) > 0
+    with pytest.raises(ValueError, match="mib >= 1"):
+        bandwidth.stream_bandwidth(mib=0)
+
+
+def test_floor_figures_ratios():
+    moved = {"bytes_moved": 1000, "bytes_moved_2_lines_per_row": 2000}
+    fl = bandwidth.floor_figures(moved, {"stream_bytes_per_s": 1e6}, {"k": 4e-3})
+    assert fl["floor_s"] == pytest.approx(1e-3) and fl["floor_s_2_lines_per_row"] == pytest.approx(2e-3)
+    k = fl["kernels"]["k"]
+    assert k["time_over_floor"] == pytest.approx(4) and k["time_over_floor_2_lines_per_row"] == pytest.approx(2)
+    assert k["floor_share"] == pytest.approx(0.25)
+
+
+def _run_quick(script, out):
+    res = subprocess.run([sys.executable, str(ROOT / "benchmarks" / script), "--quick", "--stream-mib", "16",
+                          "--out", str(out)], capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert "floor (lookup fwd)" in res.stdout
+    return json.loads(out.read_text())
+
+
+def _check_floor(meta, fl, kernels):
+    st = meta["stream"]
+    assert st["buffer_mib"] == 16 and 1e8 < st["stream_bytes_per_s"] < 1e13
+    assert meta["cpu_model"] and isinstance(meta["isa_flags"], list)
+    assert meta["kernel_isa"] in supported_cpu_capabilities()
+    assert 0 < fl["lattice_lines"] <= fl["lattice_lines_per_row"] <= 2 * fl["lattice_rows"]
+    assert fl["bytes_moved"] > fl["output_bytes"] > 0
+    assert fl["floor_s"] == pytest.approx(fl["bytes_moved"] / st["stream_bytes_per_s"])
+    assert set(kernels) <= set(fl["kernels"])
+    for k in kernels:
+        v = fl["kernels"][k]
+        assert v["median_s"] > 0 and v["time_over_floor"] == pytest.approx(v["median_s"] / fl["floor_s"])
+
+
+@pytest.mark.slow
+def test_corr_lookup_benchmark_quick_records_floors(tmp_path):
+    r = _run_quick("corr_lookup.py", tmp_path / "r.json")
+    kernels = ["lookup_fwd_ours", "lookup_fwd_raft"] + [f"lookup_fwd_ours_{i}" for i in supported_cpu_capabilities()]
+    _check_floor(r["meta"], r["configs"]["quick"]["floor"], kernels)
+
+
+@pytest.mark.slow
+def test_corr_lookup_1d_benchmark_quick_records_floors(tmp_path):
+    r = _run_quick("corr_lookup_1d.py", tmp_path / "r1.json")
+    _check_floor(r["meta"], r["configs"]["quick"]["floor"], ["lookup_fwd_ours", "lookup_fwd_raft"])
