@@ -48,7 +48,7 @@ import raft_msf.ops as ops  # noqa: E402
 from raft_msf.model import RAFTMSF, SepConvGRU, load_config  # noqa: E402
 from raft_msf.model.encoder import InstanceNorm2d, fold_batch_norms  # noqa: E402
 from raft_msf.model.packed import PackedConv2d, pack_convolutions, packing_available  # noqa: E402
-from raft_msf.model.raft_msf import _run_channels_last  # noqa: E402
+from raft_msf.model.frozen import _run_channels_last  # noqa: E402  (the optimize() snapshot's encoders)
 from raft_msf.model.update import _tanh_  # noqa: E402
 
 CL = torch.channels_last
@@ -202,7 +202,7 @@ def layout_cases(config, h, w, min_run_time):
         pair_cl = pair.contiguous(memory_format=CL)
         fnet_packed = pack_convolutions(model.fnet)  # an unpacked copy where packing_available() is False
         fnet_runs = (("batch of 2", lambda: model.fnet(pair_cl).contiguous()),
-                     ("image by image (the model's)", lambda: _run_channels_last(model.fnet, pair)),
+                     ("image by image (the snapshot's)", lambda: _run_channels_last(model.fnet, pair)),
                      ("image by image, packed", lambda: _run_channels_last(fnet_packed, pair)))
         for _, fn in fnet_runs[1:]:
             torch.testing.assert_close(fn(), fnet_runs[0][1](), rtol=1e-4, atol=1e-4)
@@ -214,7 +214,7 @@ def layout_cases(config, h, w, min_run_time):
         folded_packed = pack_convolutions(folded)
         for enc in (folded, folded_packed):
             torch.testing.assert_close(enc(img1_cl), model.cnet(img1_cl), rtol=1e-4, atol=1e-4)
-        for impl, enc in (("batch norms", model.cnet), ("folded (the model's)", folded), ("folded, packed", folded_packed)):
+        for impl, enc in (("batch norms", model.cnet), ("folded (the snapshot's)", folded), ("folded, packed", folded_packed)):
             rows.append({"case": f"cnet eval, channels-last {h}x{w}", "impl": impl,
                          "fwd_ms": _ms(lambda: enc(img1_cl), min_run_time), "fwd_bwd_ms": None})
         x = torch.randn(1, hd, h8, w8, generator=torch.Generator().manual_seed(4))

@@ -51,9 +51,42 @@ def test_infer_pair_writes_every_promised_file(images, weights, tmp_path, capsys
     assert np.load(out / "depth" / "000000.npy").shape == (40, 120)
     assert np.load(out / "scene_flow" / "000000.npy").shape == (40, 120, 3)
     np.testing.assert_allclose(np.load(out / "disparity" / "000000.npy"), disp, atol=1 / 256)
-    for name in ("disparity", "depth", "optical_flow", "scene_flow", "overview"):
-        picture = cv2.imread(str(out / "pictures" / f"000000_{name}.png"))
-        assert picture is not None and picture.dtype == np.uint8
+    _assert_pictures_show_the_outputs(out, images / "000000.png", images / "000001.png")
+
+
+#: Largest colour difference (0-255) allowed where a picture is redrawn from a stored output that
+#: was rounded: the optical flow PNG holds 1/64 px steps.
+FLOW_PICTURE_TOL = 3
+
+
+def _assert_pictures_show_the_outputs(out, path1, path2):
+    """Each picture is the package's rendering of the outputs written next to it (the float .npy
+    files exactly; the optical flow from its PNG, within its rounding), and the overview holds them."""
+    from raft_msf import viz
+    from raft_msf.data.kitti_png import read_image
+
+    def picture(name):
+        bgr = cv2.imread(str(out / "pictures" / f"000000_{name}.png"), cv2.IMREAD_COLOR)
+        assert bgr is not None, name
+        return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+    panels = {
+        "disparity": viz.disparity_to_color(np.load(out / "disparity" / "000000.npy")),
+        "depth": viz.depth_to_color(np.load(out / "depth" / "000000.npy")),
+        "optical flow": viz.flow_to_color(read_flow_png(out / "flow" / "000000.png")[0]),
+        "scene flow": viz.scene_flow_to_color(np.load(out / "scene_flow" / "000000.npy")),
+    }
+    for title, expected in panels.items():
+        got = picture(title.replace(" ", "_"))
+        assert got.shape == expected.shape, title
+        tol = FLOW_PICTURE_TOL if title == "optical flow" else 0
+        assert int(np.abs(got.astype(int) - expected.astype(int)).max()) <= tol, title
+    assert len({picture(t.replace(" ", "_")).tobytes() for t in panels}) == len(panels)  # four different pictures
+    expected = viz.overview_image([("image 1", read_image(path1)), ("image 2", read_image(path2)), *panels.items()],
+                                  columns=2)
+    got = picture("overview")
+    assert got.shape == expected.shape
+    assert int(np.abs(got.astype(int) - expected.astype(int)).max()) <= FLOW_PICTURE_TOL
 
 
 def test_infer_sequence_folder_with_calibration_file(images, weights, tmp_path):
@@ -179,6 +212,41 @@ def test_train_reports_unknown_override(capsys):
     assert "no_such_key" in capsys.readouterr().err
 
 
+def _assert_report_rows_score_their_models(report, out):
+    """Each score row of the demo's report equals the KITTI 2015 protocol run again here on what the
+    row names: the seeded untrained network, the constant baseline, the trained and the fine-tuned
+    weights (the demo's protocol: its size and iterations, flip post-processing, one direction)."""
+    import dataclasses
+
+    import torch
+
+    from raft_msf.data.kitti2015 import Kitti2015Dataset
+    from raft_msf.eval.evaluator import evaluate_constant_baseline, evaluate_kitti2015
+    from raft_msf.model import load_config
+    from raft_msf.weights import load_weights
+
+    cfg = report["config"]
+    dataset = Kitti2015Dataset(out / "data" / "kitti2015")
+    size = (cfg["height"], cfg["width"])
+
+    def score(model):
+        return evaluate_kitti2015(model, dataset, size=size, iters=cfg["iters"], flip_postprocess=True,
+                                  bidirectional=False, progress=False)["metrics"]
+
+    torch.manual_seed(cfg["seed"])
+    untrained = RAFTMSF.from_config(dataclasses.replace(load_config(cfg["model"]), iters=cfg["iters"]))
+    expected = {
+        "untrained": score(untrained),
+        "baseline": evaluate_constant_baseline(dataset, size=size, progress=False)["metrics"],
+        "trained": score(load_weights(report["training"]["weights"])),
+        "finetuned": score(load_weights(report["finetune"]["weights"])),
+    }
+    for row, metrics in expected.items():
+        for key in ("D1-all", "D2-all", "Fl-all", "SF-all", "Fl-EPE", "abs_rel"):
+            assert report[row][key] == pytest.approx(metrics[key], rel=1e-6, abs=1e-9), (row, key)
+    assert report["untrained"]["Fl-EPE"] != report["trained"]["Fl-EPE"]  # the rows are of different models
+
+
 @pytest.mark.slow
 def test_demo_smoke(tmp_path):
     out = tmp_path / "demo"
@@ -186,8 +254,7 @@ def test_demo_smoke(tmp_path):
                  "--frames-per-sequence", "3", "--num-eval-pairs", "2", "--train-steps", "2", "--iters", "2",
                  "--threads", "2", "--finetune-pairs", "1", "--finetune-steps", "1"]) == 0
     report = json.loads((out / "report.json").read_text())
-    for row in ("untrained", "baseline", "trained", "finetuned"):
-        assert 0.0 <= report[row]["SF-all"] <= 100.0
+    _assert_report_rows_score_their_models(report, out)
     assert report["training"]["steps"] == 2 and report["finetune"]["steps"] == 1
     assert "update_block.sf_head" in report["training"]["gradients"]
     assert (out / "report.md").read_text().startswith("# raft_msf demo report")

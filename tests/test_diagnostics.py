@@ -75,9 +75,11 @@ def test_supervised_overfitting_learns_flow(pairs_root):
 @pytest.mark.slow
 def test_self_supervised_training_learns_flow(pairs_root):
     # The regression guard of issue 9: self-supervised training alone, with the CPU recipe's loss
-    # (train_small_cpu.yaml), must learn the motion of the pairs it sees: Fl-EPE at least halved
-    # from the untrained network's and well below predicting no motion. Measured: 22.2 px ->
-    # 2.4 px in 100 steps, zero motion 4.9 px.
+    # (train_small_cpu.yaml), must learn the motion of the pairs it sees: its end-point error and
+    # its outlier rate well below those of predicting no motion (a collapse to zero motion, the
+    # failure of issue 9, fails both; halving the untrained network's 22 px would not). Measured
+    # (issue 30): Fl-EPE 22.2 px -> 2.58 px and Fl-all 98.4 % -> 27.7 % in 100 steps; zero motion
+    # 4.93 px and 58.3 %.
     from raft_msf.train.config import load_train_config
 
     recipe = load_train_config("train_small_cpu.yaml").loss
@@ -87,8 +89,8 @@ def test_self_supervised_training_learns_flow(pairs_root):
     records = diagnostics.overfit(pairs, cfg, mode="selfsup", steps=100, lr=1e-3, eval_every=100,
                                   loss_kwargs=loss_kwargs)
     first, last = records[0], records[-1]
-    assert last["Fl-EPE"] <= 0.5 * first["Fl-EPE"]
     assert last["Fl-EPE"] < 0.75 * first["zero_motion"]["Fl-EPE"]
+    assert last["Fl-all"] < 0.75 * first["zero_motion"]["Fl-all"]
 
 
 def test_diagnose_command(pairs_root, tmp_path, capsys):

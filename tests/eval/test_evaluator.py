@@ -107,9 +107,12 @@ def test_end_to_end_tiny_model_writes_json_csv_and_error_maps(synthetic_root, tm
     assert model.training  # mode restored
     m = res["metrics"]
     assert m["num_images"] == 2
-    for k in ("D1-all", "D2-all", "Fl-all", "SF-all", "D1-noc", "SF-fg", "abs_rel", "a3"):
-        assert 0.0 <= m[k] <= 100.0, k
-    assert m["SF-all"] >= max(m["D1-all"], m["D2-all"], m["Fl-all"]) - 1e-9
+    expected, num_valid = _scores_by_hand(model.eval(), ds, (SYN_H // 2, SYN_W // 2))
+    model.train()
+    for k, value in expected.items():
+        # the evaluator runs the frozen snapshot, the hand-made scores the plain model: a pixel at an
+        # outlier threshold may fall either way (one pixel of the smallest count)
+        assert m[k] == pytest.approx(value, abs=100.0 / num_valid[k] + 1e-9 if k.split("-")[-1] != "EPE" else 1e-4), k
     on_disk = json.loads((tmp_path / "r.json").read_text())
     assert on_disk["metrics"]["D1-all"] == pytest.approx(m["D1-all"])
     assert on_disk["protocol"]["iters"] == 2 and on_disk["protocol"]["flip_postprocess"] is True
@@ -124,6 +127,61 @@ def test_end_to_end_tiny_model_writes_json_csv_and_error_maps(synthetic_root, tm
     res1 = evaluate_kitti2015(model, ds, size=(SYN_H // 2, SYN_W // 2), progress=False, bidirectional=False)
     assert res1["metrics"]["SF-all"] == pytest.approx(m["SF-all"])
     assert res1["metrics"]["Fl-EPE"] == pytest.approx(m["Fl-EPE"], rel=1e-4)
+
+
+def _scores_by_hand(model, dataset, size, flip_postprocess=True):
+    """D1/D2/Fl/SF outliers (all, noc, fg) and Fl-EPE of ``model`` on ``dataset``, written out from the
+    KITTI rules (REFERENCE.md §7.1-7.2) in float64 numpy: the network-resolution disparity and scene
+    flow of predict_scene_flow, resized to the GT size (bilinear, align_corners=True); with the
+    original K, Z = clamp(f_x 0.54 / d, 1e-3, 80), the point Z K^-1 p moved by the scene flow and
+    projected (flow), D2 = f_x 0.54 / (Z + s_z); an outlier errs by more than 3 px and 5 % of the GT;
+    counts pooled over the dataset. Returns (scores, valid-pixel count per score)."""
+    counts, epe = {}, [0.0, 0]
+
+    def add(name, outlier, valid):
+        c = counts.setdefault(name, [0, 0])
+        c[0] += int((outlier & valid).sum())
+        c[1] += int(valid.sum())
+
+    for s in dataset:
+        img1, img2 = s.images_float()
+        disp, sf = predict_scene_flow(model, img1, img2, s.K[None], size=size, flip_postprocess=flip_postprocess,
+                                      bidirectional=False)
+        h, w = s.height, s.width
+        up = torch.nn.functional.interpolate(torch.cat([disp, sf], 1).double(), size=(h, w), mode="bilinear",
+                                             align_corners=True)[0].numpy()
+        d1 = up[0] * w
+        fx, fy, cx, cy = (float(v) for v in (s.K[0, 0], s.K[1, 1], s.K[0, 2], s.K[1, 2]))
+        z = np.clip(fx * KITTI_BASELINE_M / d1, 1e-3, 80.0)
+        v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+        x, y = (u - cx) * z / fx + up[1], (v - cy) * z / fy + up[2]
+        z2 = z + up[3]
+        flow = np.stack([fx * x / np.maximum(z2, 1e-3) + cx - u, fy * y / np.maximum(z2, 1e-3) + cy - v], -1)
+        d2 = fx * KITTI_BASELINE_M / np.where(np.abs(z2) < 1e-3, 1e-3, z2)
+
+        def outliers(err, mag):
+            return (err > 3.0) & (err > 0.05 * mag)
+
+        gt, gv = s.gt, s.gt_valid
+        o1 = outliers(np.abs(d1 - gt["disp_occ_0"]), gt["disp_occ_0"])
+        o2 = outliers(np.abs(d2 - gt["disp_occ_1"]), gt["disp_occ_1"])
+        flow_err = np.linalg.norm(flow - gt["flow_occ"], axis=-1)
+        of = outliers(flow_err, np.linalg.norm(gt["flow_occ"], axis=-1))
+        both = gv["disp_occ_0"] & gv["disp_occ_1"] & gv["flow_occ"]
+        fg = s.obj_map > 0
+        add("D1-all", o1, gv["disp_occ_0"])
+        add("D2-all", o2, gv["disp_occ_1"])
+        add("Fl-all", of, gv["flow_occ"])
+        add("SF-all", o1 | o2 | of, both)
+        add("D1-noc", o1, gv["disp_noc_0"])
+        add("SF-fg", o1 | o2 | of, both & fg)
+        epe[0] += float(flow_err[gv["flow_occ"]].sum())
+        epe[1] += int(gv["flow_occ"].sum())
+    scores = {k: 100.0 * n / d for k, (n, d) in counts.items()}
+    scores["Fl-EPE"] = epe[0] / epe[1]
+    num_valid = {k: d for k, (_, d) in counts.items()}
+    num_valid["Fl-EPE"] = epe[1]
+    return scores, num_valid
 
 
 class _Oracle(nn.Module):
@@ -149,6 +207,33 @@ class _Oracle(nn.Module):
     def forward(self, img1, img2, K, iters=None):
         disp, sf = self.table[self._key(img1)]
         return SceneFlowOutput(disp=[disp], sf=[sf], flow=[sf[:, :2]])
+
+
+class _NoisyOracle(_Oracle):
+    """The oracle's disparity and scene flow with smooth seeded errors: disparity up to +-5 px (kept
+    positive), scene flow up to +-0.4 m per component, so that part of every map is an outlier."""
+
+    def forward(self, img1, img2, K, iters=None):
+        out = super().forward(img1, img2, K, iters)
+        disp, sf = out.disp[-1], out.sf[-1]
+        g = torch.Generator().manual_seed(int(self._key(img1)[:8], 16))
+        noise = torch.nn.functional.interpolate(torch.rand(1, 4, 4, 8, generator=g) * 2 - 1, size=disp.shape[-2:],
+                                                mode="bilinear", align_corners=True)
+        disp = (disp + 5.0 / disp.shape[-1] * noise[:, :1]).clamp_min(0.1 / disp.shape[-1])
+        sf = sf + 0.4 * noise[:, 1:]
+        return SceneFlowOutput(disp=[disp], sf=[sf], flow=[sf[:, :2]])
+
+
+def test_scores_of_a_noisy_oracle_match_the_kitti_rules_written_out(synthetic_root):
+    """Outlier rates well inside (0, 100) %: each is the count of the KITTI rules computed by hand."""
+    noisy = _NoisyOracle(synthetic_root, None)
+    ds = Kitti2015Dataset(synthetic_root)
+    m = evaluate_kitti2015(noisy, ds, size=None, flip_postprocess=False, progress=False)["metrics"]
+    expected, num_valid = _scores_by_hand(noisy, ds, None, flip_postprocess=False)
+    for k, value in expected.items():
+        if k != "Fl-EPE":
+            assert 1.0 < value < 99.0, (k, value)  # a score that a wrong mask, threshold or formula moves
+        assert m[k] == pytest.approx(value, abs=100.0 / num_valid[k] + 1e-9 if k != "Fl-EPE" else 1e-4), k
 
 
 def test_oracle_scene_flow_scores_near_zero(synthetic_root):

@@ -313,3 +313,10 @@ def test_disparity_error_image_painting():
     with pytest.raises(ValueError, match="shape"):
         disparity_error_image(gt, gt, np.ones((3, 3), bool))
     assert disparity_error_image(gt, gt, np.zeros((3, 4), bool)).max() == 0
+
+
+def test_flow_outlier_threshold_is_relative_to_the_gt_magnitude():
+    """KITTI: an outlier needs |err| > 3 px AND |err| > 5 % of the GT magnitude (not the prediction's)."""
+    gt, pred = np.array([[[70.0, 0.0]]]), np.array([[[66.6, 0.0]]])  # |err| 3.4 px: 4.9 % of gt, 5.1 % of pred
+    assert not flow_outliers(pred, gt)[1][0, 0]
+    assert flow_outliers(gt, pred)[1][0, 0]

@@ -58,3 +58,12 @@ def test_bad_inputs_raise():
         edge_aware_smoothness(torch.rand(1, H, W), torch.rand(1, 3, H, W))
     with pytest.raises(ValueError, match="beta"):
         edge_aware_smoothness(torch.rand(1, 1, H, W), torch.rand(1, 3, H, W), beta=-1.0)
+
+
+def test_edge_weight_averages_the_absolute_channel_gradients():
+    """exp(-beta mean_c |dI/dx|): red rising where blue falls is an edge (|mean_c dI/dx| would be 0)."""
+    x = torch.arange(6.0) * 0.1
+    image = torch.stack([x, torch.zeros(6), 0.5 - x]).view(1, 3, 1, 6).expand(1, 3, 4, 6).contiguous()
+    field = (torch.arange(6.0) ** 2).view(1, 1, 1, 6).expand(1, 1, 4, 6).contiguous()  # second difference 2
+    got = edge_aware_smoothness_map(field, image, 10.0)
+    torch.testing.assert_close(got[0, 0, :, 1:5], torch.full((4, 4), 2.0 * math.exp(-10.0 * 0.2 / 3)))

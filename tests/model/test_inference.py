@@ -59,19 +59,114 @@ def test_matches_direct_model_call_at_network_size():
     np.testing.assert_allclose(pred.scene_flow_m, out.sf[-1][0].permute(1, 2, 0).detach().numpy(), rtol=1e-5, atol=1e-6)
 
 
-def test_batched_tensors_and_flip_postprocess():
+def _tensor(img):
+    return torch.from_numpy(img).permute(2, 0, 1).float() / 255
+
+
+def test_batched_tensors():
     model = tiny_model()
     img1, img2 = _images()
-    t1 = torch.from_numpy(img1).permute(2, 0, 1).float() / 255
-    t2 = torch.from_numpy(img2).permute(2, 0, 1).float() / 255
-    single = predict(model, t1, t2, _K(), size=SIZE)
+    other1, other2 = _images(seed=1)
+    single = predict(model, _tensor(img1), _tensor(img2), _K(), size=SIZE)
     assert single.scene_flow_m.shape == (H, W, 3)
-    batched = predict(model, torch.stack([t1, t1]), torch.stack([t2, t2]), _K(), size=SIZE)
+    other = predict(model, _tensor(other1), _tensor(other2), _K(), size=SIZE)
+    batched = predict(model, torch.stack([_tensor(other1), _tensor(img1)]), torch.stack([_tensor(other2), _tensor(img2)]),
+                      _K(), size=SIZE)
     assert batched.disparity_px.shape == (2, H, W) and batched.optical_flow_px.shape == (2, H, W, 2)
-    np.testing.assert_allclose(batched.disparity_px[1], single.disparity_px, rtol=1e-4, atol=1e-4)
-    pp = predict(model, img1, img2, _K(), size=SIZE, flip_postprocess=True)
-    assert pp.depth_m.shape == (H, W) and np.isfinite(pp.scene_flow_m).all()
-    assert not np.allclose(pp.disparity, single.disparity)
+    for i, one in enumerate((other, single)):  # each batch element is its own pair, in order
+        for field in ("disparity_px", "depth_m", "optical_flow_px", "scene_flow_m"):
+            np.testing.assert_allclose(getattr(batched, field)[i], getattr(one, field), rtol=1e-4, atol=1e-4, err_msg=field)
+    assert not np.allclose(other.disparity_px, single.disparity_px, rtol=1e-3, atol=1e-3)
+
+
+#: The flip test: a principal point off the centre (KITTI's is at 0.49 W; 0.3 W makes the
+#: flipped K differ by 40 % of the width), and a scene-flow step of 10 m per unit so that the
+#: untrained network's motion (about 1.8 m) makes the intrinsics matter.
+FLIP_CX_FRACTION = 0.3
+FLIP_SF_UPDATE_SCALE = 10.0
+#: predict runs the frozen inference snapshot, the hand-written blend the plain model: measured
+#: difference 2.1e-7 (disparity, a width fraction) and 4.8e-6 m (scene flow, |sf| about 1.8 m).
+#: The bugs it must catch: the flipped pass not flipped back (0.026 disparity, 2.9 m scene flow),
+#: the flipped pass run with the unflipped K (2.3e-4, 0.046 m), the other flip convention's
+#: principal point, one pixel off (9.2e-6, 1.9e-3 m).
+FLIP_TOL = {"disparity": 4e-6, "scene_flow_m": 1e-4}
+#: The flipped image's principal point per flip_convention (raft_msf.geometry.flip_intrinsics):
+#: the mirror of c_x about the pixel centres, W - 1 - c_x, or the release's W - c_x.
+FLIP_MIRROR = {"pixel": lambda w: w - 1, "release": lambda w: w}
+
+
+def _flip_postprocessed_by_hand(model, img1, img2, K, size, convention="pixel"):
+    """predict(..., flip_postprocess=True) written out: resize, plain + flipped pass, flip back, blend, resize back.
+
+    Returns (disparity (H, W) width fraction, scene flow (H, W, 3) m) at the input size. The
+    conventions, from REFERENCE.md §7.4 and raft_msf.geometry: pixel centres at integers, so a
+    mirrored column u becomes W - 1 - u and c_x becomes W - 1 - c_x (``convention="release"``:
+    W - c_x); the scene flow's x component changes sign; m_l = 1 - clamp(20 (x - 0.05), 0, 1) on
+    x = linspace(0, 1, W), m_r its mirror.
+    """
+    h0, w0 = img1.shape[:2]
+    h, w = size
+
+    def resize(x, to):
+        return torch.nn.functional.interpolate(x, size=to, mode="bilinear", align_corners=True)
+
+    x1, x2 = resize(_tensor(img1)[None], size), resize(_tensor(img2)[None], size)
+    sx, sy = w / w0, h / h0
+    k_net = torch.tensor([[[K[0, 0] * sx, 0.0, K[0, 2] * sx], [0.0, K[1, 1] * sy, K[1, 2] * sy], [0.0, 0.0, 1.0]]],
+                         dtype=torch.float32)
+    k_flip = k_net.clone()
+    k_flip[0, 0, 2] = FLIP_MIRROR[convention](w) - k_net[0, 0, 2]
+    with torch.no_grad():
+        plain = model(x1, x2, k_net)
+        mirrored = model(torch.flip(x1, dims=[3]), torch.flip(x2, dims=[3]), k_flip)
+    disp_l, sf_l = plain.disp[-1], plain.sf[-1]
+    disp_r = torch.flip(mirrored.disp[-1], dims=[3])
+    sf_r = torch.flip(mirrored.sf[-1], dims=[3]) * torch.tensor([-1.0, 1.0, 1.0]).view(1, 3, 1, 1)
+    ramp = torch.linspace(0.0, 1.0, w)
+    m_l = 1.0 - torch.clamp(20.0 * (ramp - 0.05), 0.0, 1.0)
+    m_r = torch.flip(m_l, dims=[0])
+
+    def blend(left, right):
+        return m_r * left + m_l * right + (1.0 - m_l - m_r) * 0.5 * (left + right)
+
+    disp = resize(blend(disp_l, disp_r), (h0, w0))[0, 0]
+    sf = resize(blend(sf_l, sf_r), (h0, w0))[0].permute(1, 2, 0)
+    return disp.numpy(), sf.numpy()
+
+
+@pytest.mark.parametrize("convention", sorted(FLIP_MIRROR))
+def test_flip_postprocess_is_the_blend_of_a_plain_and_a_flipped_pass(convention):
+    model = tiny_model(sf_update_scale=FLIP_SF_UPDATE_SCALE).eval()
+    img1, img2 = _images()
+    K = _K()
+    K[0, 2] = FLIP_CX_FRACTION * (W - 1)
+    pred = predict(model, img1, img2, K, size=SIZE, flip_postprocess=True, flip_convention=convention)
+    disp, sf = _flip_postprocessed_by_hand(model, img1, img2, K, SIZE, convention)
+    np.testing.assert_allclose(pred.disparity, disp, rtol=0, atol=FLIP_TOL["disparity"])
+    np.testing.assert_allclose(pred.scene_flow_m, sf, rtol=0, atol=FLIP_TOL["scene_flow_m"])
+    # the blend is not one of the two passes: the flipped pass changed the result
+    single = predict(model, img1, img2, K, size=SIZE)
+    assert np.abs(pred.disparity - single.disparity).max() > 100 * FLIP_TOL["disparity"]
+    assert np.abs(pred.scene_flow_m - single.scene_flow_m).max() > 100 * FLIP_TOL["scene_flow_m"]
+    # depth and optical flow follow from the blended disparity and scene flow with the ORIGINAL K
+    np.testing.assert_allclose(pred.disparity_px, pred.disparity * W, rtol=1e-6)
+    Kt = torch.from_numpy(K).float()[None]
+    flow = geometry.scene_flow_to_optical_flow(torch.from_numpy(pred.disparity)[None, None],
+                                               torch.from_numpy(pred.scene_flow_m).permute(2, 0, 1)[None], Kt)
+    np.testing.assert_allclose(pred.optical_flow_px, flow[0].permute(1, 2, 0).numpy(), rtol=1e-3, atol=1e-3)
+
+
+def test_flip_postprocess_of_a_batch_blends_each_pair_with_its_own_mirror():
+    model = tiny_model(sf_update_scale=FLIP_SF_UPDATE_SCALE).eval()
+    pairs = [_images(seed=0), _images(seed=1)]
+    K = _K()
+    K[0, 2] = FLIP_CX_FRACTION * (W - 1)
+    pred = predict(model, torch.stack([_tensor(a) for a, _ in pairs]), torch.stack([_tensor(b) for _, b in pairs]),
+                   K, size=SIZE, flip_postprocess=True)
+    for i, (img1, img2) in enumerate(pairs):
+        disp, sf = _flip_postprocessed_by_hand(model, img1, img2, K, SIZE)
+        np.testing.assert_allclose(pred.disparity[i], disp, rtol=0, atol=FLIP_TOL["disparity"], err_msg=f"pair {i}")
+        np.testing.assert_allclose(pred.scene_flow_m[i], sf, rtol=0, atol=FLIP_TOL["scene_flow_m"], err_msg=f"pair {i}")
 
 
 def test_baseline_rescales_metric_outputs():

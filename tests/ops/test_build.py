@@ -61,8 +61,35 @@ def _run_benchmark(script, *args, timeout=300):
 
 @pytest.mark.slow
 def test_benchmark_quick_runs(tmp_path):
-    _run_benchmark("corr_lookup.py", "--quick", "--out", tmp_path / "r.json")
-    assert (tmp_path / "r.json").is_file()
+    """benchmarks/corr_lookup.py --quick: its JSON holds every promised figure (each kernel copy this
+    CPU runs among them), the memory case's output size follows from the config, and the printed
+    table shows the JSON's numbers."""
+    from raft_msf.ops import supported_cpu_capabilities
+
+    out = _run_benchmark("corr_lookup.py", "--quick", "--out", tmp_path / "r.json")
+    report = json.loads((tmp_path / "r.json").read_text())
+    assert list(report["configs"]) == ["quick"]
+    res = report["configs"]["quick"]
+    cfg = res["config"]
+    assert f"== quick: B{cfg['B']} C{cfg['C']} {cfg['H']}x{cfg['W']} L{cfg['L']} r{cfg['r']}" in out
+    isas = list(supported_cpu_capabilities())
+    assert report["meta"]["kernel_isas_supported"] == isas and report["meta"]["wall_s"] > 0
+    timed = ["pyramid_raft", "pyramid_ours", "lookup_fwd_raft", "lookup_fwd_ours", "lookup_fwdbwd_raft",
+             "lookup_fwdbwd_ours", "alt_fwd_ours", "alt_fwdbwd_ours",
+             *(f"train_step_{k}" for k in ("raft", "dense", "fused", "per_lookup", "alt")),
+             *(f"lookup_fwd_ours_{isa}" for isa in isas), *(f"lookup_fwdbwd_ours_{isa}" for isa in isas)]
+    if report["meta"]["num_threads"] >= 2:
+        timed += ["lookup_fwd_ours_1thread", "lookup_fwdbwd_ours_1thread"]
+    for key in timed:
+        assert res[key]["median_s"] > 0 and res[key]["iqr_s"] >= 0 and res[key]["runs"] >= 1, key
+    for key in ("memory_allpairs", "memory_alt"):
+        assert "error" not in res[key], res[key]
+        assert res[key]["one_output_bytes"] == cfg["B"] * cfg["L"] * (2 * cfg["r"] + 1) ** 2 * cfg["H"] * cfg["W"] * 4
+        assert res[key]["peak_rss_growth_bytes"] >= 0
+    rows = {line[:44].strip(): line[44:].split() for line in out.splitlines() if line.endswith("x") and len(line) > 44}
+    for label, key in (("pyramid build", "pyramid_ours"), ("lookup fwd", "lookup_fwd_ours"),
+                       ("lookup fwd+bwd", "lookup_fwdbwd_ours"), ("train step: CorrBlock fused bwd (default)", "train_step_fused")):
+        assert rows[label][1] == f"{res[key]['median_s'] * 1e3:.1f}", (label, rows[label], res[key])
 
 
 @pytest.mark.slow

@@ -398,6 +398,19 @@ def _fuzz_private_correlation(data, g, f1, f2, c1, c2, levels, radius, scale) ->
     _close(out, ref_out.detach(), "_corr_lookup_fused")
     gf1, gf2, gc = _ops._corr_lookup_fused_backward(grad, f1_cl, f2_cl, c1, radius, True, True, True)
     _close(gc, ref[2], "_corr_lookup_fused_backward coords")
+    # gf1 is the gradient of the (scaled, channels-last) fmap1_cl, gf2 one per channels-last pooled level
+    # of fmap2: chained back to fmap1 and fmap2 they are the reference's gradients
+    _close((scale * gf1).transpose(1, 2).reshape(b, c, h1, w1), ref[0], "_corr_lookup_fused_backward fmap1")
+    assert len(gf2) == levels and all(x.shape == t.shape for x, t in zip(gf2, f2_cl))
+    f2_leaf = f2.detach().clone().requires_grad_()
+    chained, level = [], f2_leaf
+    for l in range(levels):
+        if l:
+            level = _pool(level)
+        chained.append(level.permute(0, 2, 3, 1))
+    linked = [(x, gx) for x, gx in zip(chained, gf2) if x.requires_grad]  # _pool of an empty map is a new tensor
+    g2 = torch.autograd.grad([x for x, _ in linked], f2_leaf, [gx for _, gx in linked], allow_unused=True)[0]
+    _close(torch.zeros_like(f2) if g2 is None else g2, ref[1], "_corr_lookup_fused_backward fmap2")
 
     # one operand of the wrong shape: a RuntimeError, never a read past a buffer
     if b * h1 * w1:
@@ -483,14 +496,27 @@ def _pool(t: torch.Tensor) -> torch.Tensor:
     return torch.nn.functional.avg_pool2d(t, 2, stride=2)
 
 
+_MAX_THREADS = torch.get_num_threads()
+
+
 @FUZZ
-@given(n=st.integers(-3, 5000))
-def test_fuzz_parallel_threads_used(n):
+@given(n=st.integers(-3, 5000), threads=st.integers(1, _MAX_THREADS))
+def test_fuzz_parallel_threads_used(n, threads):
+    """A parallel_for of n items with grain 1 on T threads runs on exactly the threads ATen's OpenMP
+    split gives work to: min(T, n) threads share n in chunks of ceil(n / min(T, n)), so
+    ceil(n / chunk) of them get a chunk (all T once n >= T, up to the rounding of the chunks)."""
     if n < 1:
         with pytest.raises(RuntimeError, match="n must be >= 1"):
             _ops._parallel_threads_used(n)
         return
-    assert 1 <= _ops._parallel_threads_used(n) <= torch.get_num_threads()
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        used = _ops._parallel_threads_used(n)
+    finally:
+        torch.set_num_threads(before)
+    chunk = -(-n // min(threads, n))
+    assert used == -(-n // chunk), (n, threads, used)
 
 
 @settings(FUZZ, max_examples=max(3, EXAMPLES // 3))

@@ -62,3 +62,14 @@ def tiny_overrides(root: Path, out_dir: Path, **extra) -> List[str]:
     ]
     items += [f"{k.replace('__', '.')}={v}" for k, v in extra.items()]
     return items
+
+
+@pytest.fixture(autouse=True)
+def _restore_torch_threads():
+    """A trainer with ``num_threads`` sets torch's process-wide thread count: give it back after
+    each test (else later tests, e.g. the op thread checks, run on the trainer's one thread)."""
+    import torch
+
+    threads = torch.get_num_threads()
+    yield
+    torch.set_num_threads(threads)

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+from raft_msf.io_utils import atomic_write_text
 from raft_msf.train import checkpoint as ck
 
 
@@ -106,3 +107,54 @@ def test_keep_prunes_oldest(tmp_path):
     for step in (1, 2, 3, 4):
         ck.save_checkpoint(tmp_path, step, model=model, keep=2)
     assert [p.name for p in ck.list_checkpoints(tmp_path)] == ["step_00000003.pt", "step_00000004.pt"]
+
+
+def test_latest_pointer_moves_only_after_its_checkpoint_is_complete(tmp_path, monkeypatch):
+    """The documented order: the checkpoint file is renamed into place (complete), then `latest` is
+    renamed onto its new content, so a crash between any two steps leaves a pointer that names a
+    complete file. Every os.replace is intercepted: at the pointer's rename, the file it is about to
+    name must already load."""
+    import os
+
+    model, opt, sched = _parts()
+    ck.save_checkpoint(tmp_path, 1, model=model, optimizer=opt, scheduler=sched)
+    real_replace = os.replace
+    renames = []
+
+    def spy(src, dst, *args, **kwargs):
+        dst = os.fspath(dst)
+        if os.path.basename(dst) == ck.LATEST_POINTER:
+            named = open(src).read().strip()
+            state = ck.load_checkpoint(tmp_path / named)  # complete and in place before the pointer moves
+            renames.append(("latest", named, state["step"]))
+        else:
+            renames.append(("file", os.path.basename(dst), None))
+        return real_replace(src, dst, *args, **kwargs)
+
+    monkeypatch.setattr(os, "replace", spy)
+    path = ck.save_checkpoint(tmp_path, 2, model=model, optimizer=opt, scheduler=sched)
+    monkeypatch.setattr(os, "replace", real_replace)
+    assert renames == [("file", path.name, None), ("latest", path.name, 2)], renames
+    assert ck.latest_checkpoint(tmp_path, verify=False) == path
+
+
+def test_prune_keeps_the_checkpoint_latest_names(tmp_path):
+    """A resume from an older checkpoint points `latest` at it: pruning never deletes that file."""
+    model, _, _ = _parts()
+    paths = [ck.save_checkpoint(tmp_path, step, model=model) for step in (1, 2, 3)]
+    atomic_write_text(tmp_path / ck.LATEST_POINTER, paths[0].name + "\n")
+    removed = ck.prune_checkpoints(tmp_path, keep=1)
+    assert removed == [paths[1]]
+    assert ck.list_checkpoints(tmp_path) == [paths[0], paths[2]]
+    assert ck.latest_checkpoint(tmp_path) == paths[0]
+
+
+def test_newer_format_version_is_refused(tmp_path):
+    model, _, _ = _parts()
+    path = ck.save_checkpoint(tmp_path, 1, model=model)
+    payload = torch.load(path, weights_only=True)
+    assert payload["version"] == ck.CHECKPOINT_VERSION
+    payload["version"] = ck.CHECKPOINT_VERSION + 1
+    torch.save(payload, path)
+    with pytest.raises(ck.CheckpointError, match=f"format version {ck.CHECKPOINT_VERSION + 1}, newer"):
+        ck.load_checkpoint(path)

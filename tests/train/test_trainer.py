@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import subprocess
@@ -15,9 +16,9 @@ import pytest
 import torch
 
 from raft_msf.train import ConfigError, Trainer, load_checkpoint, load_train_config, train
-from raft_msf.train.checkpoint import latest_checkpoint, list_checkpoints
+from raft_msf.train.checkpoint import checkpoint_name, latest_checkpoint, list_checkpoints
 
-from .conftest import tiny_overrides
+from .conftest import HEIGHT, WIDTH, tiny_overrides
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -115,6 +116,24 @@ def test_resume_after_sigkill(synthetic_root, tmp_path):
     assert f"at step {k}" in text and f"done: step {target}" in text, text
     steps = [load_checkpoint(p)["step"] for p in list_checkpoints(ckdir)]  # all load: none torn
     assert max(steps) == target and set(range(k + 1, target + 1)) <= set(steps)
+    _assert_continues_the_optimizer(load_checkpoint(ckdir / checkpoint_name(k)),
+                                    load_checkpoint(ckdir / checkpoint_name(k + 1)))
+
+
+def _assert_continues_the_optimizer(before, after):
+    """``after`` (one step past ``before``) was made by an optimizer and scheduler that resumed from
+    ``before``'s states, not fresh ones: Adam's step count went on, exp_avg_sq decayed from
+    before's (v' = beta2 v + (1 - beta2) g^2 >= beta2 v elementwise, exactly in float: the product
+    is the one Adam rounds, the added term is >= 0), and the schedule's step count went on."""
+    k = before["step"]
+    sa, sb = before["optimizer"]["state"], after["optimizer"]["state"]
+    assert sa.keys() == sb.keys() and sa
+    beta2 = after["optimizer"]["param_groups"][0]["betas"][1]
+    for i in sa:
+        assert float(sa[i]["step"]) == k and float(sb[i]["step"]) == k + 1, (i, sa[i]["step"], sb[i]["step"])
+        v0, v1 = sa[i]["exp_avg_sq"], sb[i]["exp_avg_sq"]
+        assert bool((v1 >= v0 * beta2).all()), f"parameter {i}: exp_avg_sq restarted instead of continuing"
+    assert after["scheduler"]["last_epoch"] == before["scheduler"]["last_epoch"] + 1 == k + 1
 
 
 # A child training process that SIGKILLs itself at one chosen moment: inside the torch.save of a
@@ -208,12 +227,95 @@ def test_validation_and_tensorboard_fallback(synthetic_root, tmp_path, monkeypat
     assert len(val) == 1 and val[0]["total"] > 0
 
 
+def _tensorboard_run(synthetic_root, out):
+    """Two logged steps with images and a validation at step 2; returns (result, the JSON log's records)."""
+    split = synthetic_root / "raw" / "train_files.txt"
+    cfg = load_train_config(None, tiny_overrides(synthetic_root, out, total_steps=2, tensorboard="true", image_every=1,
+                                                 val_every=2, data__val_split_file=split, data__val_max_batches=1))
+    result = train(cfg)
+    return result, [json.loads(l) for l in result.log_path.read_text().splitlines()]
+
+
+def _expected_scalars(records, result):
+    """{(tag, step): value} that the trainer promises TensorBoard: each JSON train record's values as
+    train/<field> (all but kind, step, time) and each validation record's terms as val/<term>."""
+    expected = {}
+    for r in records:
+        skip = ("kind", "step", "time") if r["kind"] == "train" else ("kind", "step", "epoch", "time")
+        for k, v in r.items():
+            if k not in skip:
+                expected[(f"{r['kind']}/{k}", r["step"])] = v
+    assert [(step, expected[("val/total", step)]) for step, _ in result.val_history] == result.val_history
+    return expected
+
+
+class _RecordingSummaryWriter:
+    """Stands in for torch.utils.tensorboard.SummaryWriter: records every call."""
+
+    instances: list = []
+
+    def __init__(self, log_dir=None, **kwargs):
+        self.log_dir, self.scalars, self.images, self.closed = log_dir, {}, [], False
+        _RecordingSummaryWriter.instances.append(self)
+
+    def add_scalar(self, tag, value, step):
+        self.scalars[(tag, int(step))] = float(value)
+
+    def add_image(self, tag, image, step):
+        self.images.append((tag, int(step), tuple(image.shape), image.dtype, float(image.min()), float(image.max())))
+
+    def flush(self):
+        pass
+
+    def close(self):
+        self.closed = True
+
+
+def test_tensorboard_logging_calls_match_the_json_log(synthetic_root, tmp_path, monkeypatch):
+    """The logging path, whether or not the tensorboard package is installed: a recording
+    SummaryWriter gets each JSON record's values under train/<field> and val/<term> at its step,
+    the two pictures of every step (C x H x W in [0, 1]), and is closed."""
+    import types
+
+    fake = types.ModuleType("torch.utils.tensorboard")
+    fake.SummaryWriter = _RecordingSummaryWriter
+    monkeypatch.setitem(sys.modules, "torch.utils.tensorboard", fake)
+    monkeypatch.setattr(_RecordingSummaryWriter, "instances", [])
+    result, records = _tensorboard_run(synthetic_root, tmp_path / "tb")
+    (writer,) = _RecordingSummaryWriter.instances
+    assert Path(writer.log_dir) == tmp_path / "tb" / "tensorboard" and writer.closed
+    expected = _expected_scalars(records, result)
+    assert [(r["kind"], r["step"]) for r in records] == [("train", 1), ("train", 2), ("val", 2)]
+    assert writer.scalars.keys() == expected.keys()
+    for key, value in expected.items():
+        assert writer.scalars[key] == pytest.approx(value, rel=1e-6), key
+    shapes = {(tag, step): (shape, dtype, lo, hi) for tag, step, shape, dtype, lo, hi in writer.images}
+    assert sorted(shapes) == [("train/disp", 1), ("train/disp", 2), ("train/l1", 1), ("train/l1", 2)]
+    for (tag, _), (shape, dtype, lo, hi) in shapes.items():
+        assert shape[1:] == (HEIGHT, WIDTH) and shape[0] in (1, 3) and dtype == torch.float32, tag
+        assert 0.0 <= lo and hi <= 1.0 and hi > lo, tag
+
+
 def test_tensorboard_writes_events_when_installed(synthetic_root, tmp_path):
-    pytest.importorskip("tensorboard")
-    cfg = load_train_config(None, tiny_overrides(synthetic_root, tmp_path / "tb", total_steps=1, tensorboard="true",
-                                                 image_every=1))
-    train(cfg)
-    assert list((tmp_path / "tb" / "tensorboard").glob("events.out.tfevents.*"))
+    """The real writer (when the tensorboard package is installed): the event file, read back with
+    tensorboard's EventAccumulator, holds the same scalars and the pictures."""
+    pytest.importorskip("tensorboard", reason="the tensorboard package is not installed (pip install tensorboard); "
+                        "test_tensorboard_logging_calls_match_the_json_log covers the logging calls without it")
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    result, records = _tensorboard_run(synthetic_root, tmp_path / "tb")
+    (events,) = (tmp_path / "tb" / "tensorboard").glob("events.out.tfevents.*")
+    acc = EventAccumulator(str(events), size_guidance={"scalars": 0, "images": 0})
+    acc.Reload()
+    got = {(tag, e.step): e.value for tag in acc.Tags()["scalars"] for e in acc.Scalars(tag)}
+    expected = _expected_scalars(records, result)
+    assert got.keys() == expected.keys()
+    for key, value in expected.items():
+        assert got[key] == pytest.approx(value, rel=1e-6), key  # stored as float32
+    assert sorted(acc.Tags()["images"]) == ["train/disp", "train/l1"]
+    for tag in ("train/disp", "train/l1"):
+        images = acc.Images(tag)
+        assert [e.step for e in images] == [1, 2] and all((e.width, e.height) == (WIDTH, HEIGHT) for e in images)
 
 
 def test_disparity_only_steps_keep_the_scene_flow_head_out_of_training(synthetic_root, tmp_path):
@@ -238,10 +340,32 @@ def test_disparity_only_steps_keep_the_scene_flow_head_out_of_training(synthetic
 
 
 def test_bf16_step_on_cpu(synthetic_root, tmp_path):
-    cfg = load_train_config(None, tiny_overrides(synthetic_root, tmp_path / "bf16", total_steps=1,
-                                                 mixed_precision="bf16"))
-    result = train(cfg)
-    assert result.final_step == 1 and all(v == v for _, v in result.loss_history)
+    """mixed_precision=bf16 on the CPU: the convolutions of the training step compute in bfloat16
+    (CPU autocast; seen by a global forward hook), the weights stay float32, the loss is finite."""
+    from torch.nn.modules.module import register_module_forward_hook
+
+    seen = {}
+
+    def record(module, args, output):
+        if isinstance(module, torch.nn.Conv2d) and isinstance(output, torch.Tensor):
+            seen[output.dtype] = seen.get(output.dtype, 0) + 1
+
+    def run(name, precision):
+        seen.clear()
+        handle = register_module_forward_hook(record)
+        try:
+            result = train(load_train_config(None, tiny_overrides(synthetic_root, tmp_path / name, total_steps=1,
+                                                                  mixed_precision=precision)))
+        finally:
+            handle.remove()
+        return result, dict(seen)
+
+    result, dtypes = run("bf16", "bf16")
+    assert result.final_step == 1 and all(math.isfinite(v) for _, v in result.loss_history)
+    assert dtypes.get(torch.bfloat16, 0) > 0 and dtypes.get(torch.bfloat16, 0) >= dtypes.get(torch.float32, 0), dtypes
+    assert {v.dtype for v in _params(result.last_checkpoint).values() if v.is_floating_point()} == {torch.float32}
+    _, plain = run("fp32", "none")  # the same hook sees float32 convolutions without mixed precision
+    assert plain.keys() == {torch.float32}, plain
 
 
 def test_fp16_on_cpu_is_a_clear_error(synthetic_root, tmp_path):

@@ -1,0 +1,314 @@
+# Mutants for tests/mutation/mutate.py: plausible one-line bugs, each with the tests meant to catch it.
+#
+# Fields: id; file (repository-relative); original (an exact snippet, found exactly once in the
+# file); replacement; tests (pytest paths or node ids, repository-relative); note (what the bug
+# is); optional timeout (seconds); optional equivalent: true for a mutant that no test can kill
+# because it does not change behaviour (its note says why; it is reported, not scored).
+# tests/mutation/test_mutants_listed.py checks that every snippet still occurs exactly once: when
+# the code changes, refresh the snippet (python tests/mutation/mutate.py --list shows STALE ones).
+# The first six are the bugs the suite let through at baea46f (issue 30).
+mutants:
+  # ---- the six survivors of issue 30 -------------------------------------------------------
+  - id: recurrence_lookup_ignores_sf
+    file: raft_msf/model/raft_msf.py
+    original: "coords, flow8 = project_scene_flow(disp_lookup, sf, K8, cfg.baseline)"
+    replacement: "coords, flow8 = project_scene_flow(disp_lookup, sf * 0, K8, cfg.baseline)"
+    tests: [tests/model/test_golden_recurrence.py]
+    note: the 1/8 lookup ignores the current scene flow (RAFT's iterative refinement broken)
+  - id: predict_flip_not_flipped_back
+    file: raft_msf/inference.py
+    original: "disp_r, sf_r = flip_back(out.disp[-1][b:], out.sf[-1][b:])"
+    replacement: "disp_r, sf_r = out.disp[-1][b:], out.sf[-1][b:]"
+    tests: [tests/model/test_inference.py]
+    note: predict blends the flipped pass without flipping it back
+  - id: predict_flip_unflipped_K
+    file: raft_msf/inference.py
+    original: "K_flip = flip_intrinsics(K_net, net_size[1], flip_convention)"
+    replacement: "K_flip = K_net"
+    tests: [tests/model/test_inference.py]
+    note: the flipped pair runs with the unflipped intrinsics
+  - id: convert_refuses_bare_state_dict
+    file: raft_msf/weights.py
+    original: "    if others or not ckpt:\n"
+    replacement: "    if others or ckpt:\n"
+    tests: [tests/model/test_weights.py]
+    note: convert_released_checkpoint refuses a bare state-dict .ckpt
+  - id: convert_keeps_flow_head
+    file: raft_msf/weights.py
+    original: '_DROP = (re.compile(r"^sf_head\."), re.compile(r"^update_block\.flow_head\."), re.compile(r"\.norm3\."))'
+    replacement: '_DROP = (re.compile(r"^sf_head\."), re.compile(r"\.norm3\."))'
+    tests: [tests/model/test_weights.py]
+    note: the release's leftover update_block.flow_head keys are no longer dropped
+  - id: checkpoint_latest_before_file
+    file: raft_msf/train/checkpoint.py
+    original: "    with atomic_path(path) as tmp:\n        torch.save(payload, tmp)\n    atomic_write_text(directory / LATEST_POINTER, path.name + \"\\n\")\n"
+    replacement: "    atomic_write_text(directory / LATEST_POINTER, path.name + \"\\n\")\n    with atomic_path(path) as tmp:\n        torch.save(payload, tmp)\n"
+    tests: [tests/train/test_checkpoint.py]
+    note: the latest pointer is written before the checkpoint file (two lines swapped)
+
+  # ---- the recurrence (raft_msf/model) -----------------------------------------------------
+  - id: recurrence_lookup_at_unmoved_grid
+    file: raft_msf/model/raft_msf.py
+    original: "corr = corr_fn(coords.detach())"
+    replacement: "corr = corr_fn((coords - flow8).detach())"
+    tests: [tests/model/test_golden_recurrence.py]
+    note: the lookup coordinates are never updated (always the pixel grid)
+  - id: recurrence_sf_update_scale_ignored
+    file: raft_msf/model/raft_msf.py
+    original: "sf = sf + cfg.sf_update_scale * delta_sf.float()"
+    replacement: "sf = sf + delta_sf.float()"
+    tests: [tests/model/test_golden_recurrence.py]
+    note: sf_update_scale ignored
+  - id: recurrence_sigmoid_dropped
+    file: raft_msf/model/raft_msf.py
+    original: "return torch.sigmoid(logit) * self.config.max_disp"
+    replacement: "return logit * self.config.max_disp"
+    tests: [tests/model/test_golden_recurrence.py]
+    note: disparity = logit * max_disp (the sigmoid dropped)
+  - id: recurrence_K8_unscaled
+    file: raft_msf/model/raft_msf.py
+    original: "K8 = scale_intrinsics(K, w8 / width, h8 / height)"
+    replacement: "K8 = K"
+    tests: [tests/model/test_golden_recurrence.py]
+    note: the 1/8 projection uses the full-resolution intrinsics
+  - id: recurrence_init_head_gradient_dropped
+    file: raft_msf/model/raft_msf.py
+    original: "base = disp_logit if (itr == 0 and cfg.disp_init_grad) else logit_in"
+    replacement: "base = logit_in"
+    tests: [tests/model/test_golden_recurrence.py]
+    note: disp_init_grad ignored (the init head never gets a gradient)
+  - id: recurrence_sf_state_not_detached
+    file: raft_msf/model/raft_msf.py
+    original: "            sf = sf.detach()\n"
+    replacement: "            sf = sf\n"
+    tests: [tests/model/test_golden_recurrence.py]
+    note: the scene-flow state is not detached between iterations
+  - id: recurrence_logit_state_not_detached
+    file: raft_msf/model/raft_msf.py
+    original: "logit_in = disp_logit.detach()"
+    replacement: "logit_in = disp_logit"
+    tests: [tests/model/test_golden_recurrence.py]
+    note: the disparity state is not detached between iterations
+  - id: recurrence_update_fed_fraction
+    file: raft_msf/model/raft_msf.py
+    original: "net, context, corr, flow8.detach(), logit_in, sf, output, channels_last)"
+    replacement: "net, context, corr, flow8.detach(), disp_lookup, sf, output, channels_last)"
+    tests: [tests/model/test_golden_recurrence.py]
+    note: the motion encoder sees sigmoid(logit) * 0.3 instead of the logit (REFERENCE.md 3.6 item 5)
+  - id: recurrence_upsample_logit
+    file: raft_msf/model/raft_msf.py
+    original: "up = upsample(torch.cat([self._disp_fraction(disp_logit), sf], dim=1), mask, DOWNSAMPLE, pad)"
+    replacement: "up = upsample(torch.cat([disp_logit, sf], dim=1), mask, DOWNSAMPLE, pad)"
+    tests: [tests/model/test_golden_recurrence.py]
+    note: the logit is upsampled instead of the disparity
+  - id: recurrence_hidden_state_relu
+    file: raft_msf/model/raft_msf.py
+    original: "net = torch.tanh(net)"
+    replacement: "net = torch.relu(net)"
+    tests: [tests/model/test_golden_recurrence.py]
+    note: the initial hidden state through relu instead of tanh
+  - id: recurrence_context_tanh
+    file: raft_msf/model/raft_msf.py
+    original: "inp = torch.relu(inp)"
+    replacement: "inp = torch.tanh(inp)"
+    tests: [tests/model/test_golden_recurrence.py]
+    note: the context features through tanh instead of relu
+  - id: recurrence_first_lookup_switch_swapped
+    file: raft_msf/model/raft_msf.py
+    original: "if itr == 0 and cfg.first_lookup_raw_logit:"
+    replacement: "if itr == 0 and not cfg.first_lookup_raw_logit:"
+    tests: [tests/model/test_golden_recurrence.py]
+    equivalent: true
+    note: >-
+      equivalent: the scene flow is zero at the first lookup, so its projection is the identity
+      whatever the disparity; swapping the switch moves no value beyond 4e-8 (float rounding)
+  - id: update_mask_not_detached
+    file: raft_msf/model/update.py
+    original: "mask = self.mask(heads_in.detach() if self.mask_detach else heads_in)"
+    replacement: "mask = self.mask(heads_in)"
+    tests: [tests/model/test_golden_recurrence.py]
+    note: mask_detach ignored (the upsampling loss reaches the GRU through the mask head)
+
+  # ---- predict (raft_msf/inference.py) -----------------------------------------------------
+  - id: flip_back_keeps_sf_x
+    file: raft_msf/inference.py
+    original: "torch.cat([-sf[:, :1], sf[:, 1:]], dim=1)"
+    replacement: "torch.cat([sf[:, :1], sf[:, 1:]], dim=1)"
+    tests: [tests/model/test_inference.py]
+    note: flip_back does not negate the scene flow's x component
+  - id: flip_blend_ramp_slope
+    file: raft_msf/inference.py
+    original: "m_l = 1.0 - torch.clamp(20.0 * (x - 0.05), 0.0, 1.0)"
+    replacement: "m_l = 1.0 - torch.clamp(10.0 * (x - 0.05), 0.0, 1.0)"
+    tests: [tests/model/test_inference.py]
+    note: the blend's ramp twice as long
+  - id: flip_blend_masks_swapped
+    file: raft_msf/inference.py
+    original: "return m_r * l + m_l * r_flipped_back + (1.0 - m_l - m_r) * 0.5 * (l + r_flipped_back)"
+    replacement: "return m_l * l + m_r * r_flipped_back + (1.0 - m_l - m_r) * 0.5 * (l + r_flipped_back)"
+    tests: [tests/model/test_inference.py]
+    note: each edge takes the pass that does not see it
+  - id: predict_blend_with_itself
+    file: raft_msf/inference.py
+    original: "disp = _blend_flipped(out.disp[-1][:b], disp_r)"
+    replacement: "disp = _blend_flipped(out.disp[-1][:b], out.disp[-1][:b])"
+    tests: [tests/model/test_inference.py]
+    note: the disparity is not blended with the flipped pass
+  - id: predict_flip_convention_ignored
+    file: raft_msf/inference.py
+    original: "K_flip = flip_intrinsics(K_net, net_size[1], flip_convention)"
+    replacement: "K_flip = flip_intrinsics(K_net, net_size[1])"
+    tests: [tests/model/test_inference.py]
+    note: flip_convention='release' runs with the pixel convention's principal point
+  - id: flip_intrinsics_conventions_swapped
+    file: raft_msf/geometry.py
+    original: 'mirror = width - 1 if convention == "pixel" else width'
+    replacement: 'mirror = width if convention == "pixel" else width - 1'
+    tests: [tests/model/test_inference.py]
+    note: the two flip conventions' principal points swapped (one pixel apart)
+  - id: predict_K_not_scaled_to_network_size
+    file: raft_msf/inference.py
+    original: "return scale_intrinsics(K, dst[1] / src[1], dst[0] / src[0])"
+    replacement: "return K"
+    tests: [tests/model/test_inference.py]
+    note: the network runs with the intrinsics of the original size
+  - id: predict_baseline_not_applied_to_sf
+    file: raft_msf/inference.py
+    original: "sf = _resize(sf.float(), (height, width)).cpu() * (baseline / model_baseline)"
+    replacement: "sf = _resize(sf.float(), (height, width)).cpu()"
+    tests: [tests/model/test_inference.py]
+    note: a baseline != the model's leaves the scene flow unscaled
+
+  # ---- the release conversion (raft_msf/weights.py) ----------------------------------------
+  - id: convert_strips_one_prefix_only
+    file: raft_msf/weights.py
+    original: '_RELEASE_PREFIXES = ("_model.", "module.")'
+    replacement: '_RELEASE_PREFIXES = ("_model.",)'
+    tests: [tests/model/test_weights.py]
+    note: the DistributedDataParallel prefix module. is kept
+  - id: convert_init_head_second_conv_misnamed
+    file: raft_msf/weights.py
+    original: '(r"^disp_head\.1\.0\.", "disp_init_head.layers.2."),'
+    replacement: '(r"^disp_head\.1\.0\.", "disp_init_head.layers.1."),'
+    tests: [tests/model/test_weights.py]
+    note: the init head's second convolution renamed to the activation's index
+
+  # ---- training checkpoints (raft_msf/train/checkpoint.py) ----------------------------------
+  - id: checkpoint_latest_not_atomic
+    file: raft_msf/train/checkpoint.py
+    original: "    atomic_write_text(directory / LATEST_POINTER, path.name + \"\\n\")\n"
+    replacement: "    (directory / LATEST_POINTER).write_text(path.name + \"\\n\")\n"
+    tests: [tests/train/test_checkpoint.py]
+    note: the latest pointer is rewritten in place (a crash can leave it empty)
+  - id: checkpoint_numpy_rng_not_restored
+    file: raft_msf/train/checkpoint.py
+    original: "    np.random.set_state(_numpy_state_from_plain(state[\"numpy\"]))\n"
+    replacement: "    _numpy_state_from_plain(state[\"numpy\"])\n"
+    tests: [tests/train/test_checkpoint.py]
+    note: the numpy RNG state is decoded but not restored
+  - id: checkpoint_prune_removes_latest
+    file: raft_msf/train/checkpoint.py
+    original: "        if p.name == protected:\n"
+    replacement: "        if False:\n"
+    tests: [tests/train/test_checkpoint.py]
+    note: pruning may delete the checkpoint that latest names
+  - id: checkpoint_newer_version_accepted
+    file: raft_msf/train/checkpoint.py
+    original: "if int(payload.get(\"version\", 0)) > CHECKPOINT_VERSION:"
+    replacement: "if int(payload.get(\"version\", 0)) > CHECKPOINT_VERSION + 1:"
+    tests: [tests/train/test_checkpoint.py]
+    note: a checkpoint of a newer format version is read as if it were this one
+
+  # ---- losses (raft_msf/losses) -------------------------------------------------------------
+  - id: ssim_constant_swapped
+    file: raft_msf/losses/photometric.py
+    original: "numerator = (2 * mu_x * mu_y + SSIM_C1) * (2 * sigma_xy + SSIM_C2)"
+    replacement: "numerator = (2 * mu_x * mu_y + SSIM_C1) * (2 * sigma_xy + SSIM_C1)"
+    tests: [tests/losses/test_loss_photometric.py]
+    note: SSIM's C2 replaced by C1 in the numerator
+  - id: photometric_weights_swapped
+    file: raft_msf/losses/photometric.py
+    original: "return (1 - ssim_weight) * l1 + ssim_weight * ssim"
+    replacement: "return ssim_weight * l1 + (1 - ssim_weight) * ssim"
+    tests: [tests/losses/test_loss_photometric.py]
+    note: alpha weights L1 and SSIM the wrong way round
+  - id: smoothness_edge_weight_signed
+    file: raft_msf/losses/smoothness.py
+    original: "weight_x = torch.exp(-beta * _forward_diff_x(image).abs().mean(dim=1, keepdim=True))"
+    replacement: "weight_x = torch.exp(-beta * _forward_diff_x(image).mean(dim=1, keepdim=True).abs())"
+    tests: [tests/losses/test_loss_smoothness.py]
+    note: the edge weight takes |mean_c dI| instead of mean_c |dI|
+  - id: sequence_weights_reversed
+    file: raft_msf/losses/selfsup.py
+    original: "return [gamma ** (num_iterations - i - 1) for i in range(num_iterations)]"
+    replacement: "return [gamma ** i for i in range(num_iterations)]"
+    tests: [tests/losses/test_loss_selfsup.py]
+    note: the first iteration weighs most
+  - id: stereo_reconstruction_wrong_direction
+    file: raft_msf/losses/disparity.py
+    original: "coords = torch.cat([grid[:, 0:1] - disp_left * shift, grid[:, 1:2]], dim=1)"
+    replacement: "coords = torch.cat([grid[:, 0:1] + disp_left * shift, grid[:, 1:2]], dim=1)"
+    tests: [tests/losses/test_loss_disparity.py]
+    note: the left view is sampled from the right one at u + d
+  - id: scene_flow_points_without_sf
+    file: raft_msf/losses/scene_flow.py
+    original: "point_error = channel_norm(points_src + sf_src - points_warp) / norm_src"
+    replacement: "point_error = channel_norm(points_src - points_warp) / norm_src"
+    tests: [tests/losses/test_loss_scene_flow.py]
+    note: the 3-D point term forgets the scene flow
+  - id: scene_flow_consistency_sign
+    file: raft_msf/losses/scene_flow.py
+    original: "consistency = masked_mean(channel_norm(sf_src + sf_warp) / norm_src, mask_src)"
+    replacement: "consistency = masked_mean(channel_norm(sf_src - sf_warp) / norm_src, mask_src)"
+    tests: [tests/losses/test_loss_scene_flow.py]
+    note: forward-backward consistency asks s_f = s_b instead of s_f = -s_b
+  - id: balance_magnitudes_not_detached
+    file: raft_msf/losses/selfsup.py
+    original: "magnitudes = torch.stack([loss.detach() for loss in losses])"
+    replacement: "magnitudes = torch.stack([loss for loss in losses])"
+    tests: [tests/losses/test_loss_selfsup.py]
+    note: the balancing factors m / L carry gradients
+
+  # ---- KITTI metrics (raft_msf/eval/metrics.py) ---------------------------------------------
+  - id: outlier_rule_or
+    file: raft_msf/eval/metrics.py
+    original: "return (err > abs_thresh) & (rel > rel_thresh)"
+    replacement: "return (err > abs_thresh) | (rel > rel_thresh)"
+    tests: [tests/eval/test_metrics.py, tests/eval/test_evaluator.py]
+    note: an outlier by either threshold instead of both
+  - id: outlier_rule_not_strict
+    file: raft_msf/eval/metrics.py
+    original: "return (err > abs_thresh) & (rel > rel_thresh)"
+    replacement: "return (err >= abs_thresh) & (rel > rel_thresh)"
+    tests: [tests/eval/test_metrics.py, tests/eval/test_evaluator.py]
+    note: an error of exactly 3 px counts
+  - id: flow_outlier_relative_to_prediction
+    file: raft_msf/eval/metrics.py
+    original: "mag = np.sqrt((gt**2).sum(-1))"
+    replacement: "mag = np.sqrt((pred**2).sum(-1))"
+    tests: [tests/eval/test_metrics.py, tests/eval/test_evaluator.py]
+    note: the flow's relative threshold uses the predicted magnitude
+  - id: depth_abs_rel_over_prediction
+    file: raft_msf/eval/metrics.py
+    original: '"abs_rel": float(np.mean(np.abs(gt - pred) / gt)),'
+    replacement: '"abs_rel": float(np.mean(np.abs(gt - pred) / pred)),'
+    tests: [tests/eval/test_metrics.py, tests/eval/test_evaluator.py]
+    note: abs_rel divides by the prediction
+  - id: sf_outlier_without_d2
+    file: raft_msf/eval/metrics.py
+    original: "osf = o1 | o2 | of"
+    replacement: "osf = o1 | of"
+    tests: [tests/eval/test_metrics.py, tests/eval/test_evaluator.py]
+    note: SF outliers ignore D2
+  - id: sf_valid_without_disp2
+    file: raft_msf/eval/metrics.py
+    original: "vsf = v1 & v2 & vf"
+    replacement: "vsf = v1 & vf"
+    tests: [tests/eval/test_metrics.py, tests/eval/test_evaluator.py]
+    note: SF counted where disp_occ_1 has no GT
+  - id: noc_mask_ignored
+    file: raft_msf/eval/metrics.py
+    original: "n1 = m[\"noc_disp1_valid\"] & v1"
+    replacement: "n1 = v1"
+    tests: [tests/eval/test_metrics.py, tests/eval/test_evaluator.py]
+    note: D1-noc counted over the occ mask
