@@ -39,6 +39,13 @@ Method:
     as many threads as torch): the final iteration only, so their like-for-like baseline is
     "final" (``vs_final``: a ratio per round, final's time over theirs).
     ``registered_ops`` lists the torch.ops.raft_msf operators found.
+  * Floors (issue 29; ``--no-floor`` skips them): after the timings, one more process per size counts
+    the FLOPs of each computation the paths run (raft_msf's pure-torch formulation, every iteration
+    upsampled or the final one only; the release formulation) and measures this host's float32
+    rates (benchmarks/compute_floor.py): the ``peak`` floor is the counted FLOPs at the best of a
+    2048^2 sgemm and a 128->128 3x3 convolution at H/2 x W/2, the ``layers`` floor the model's
+    convolutions each timed alone at its own shape plus the matmuls at the sgemm rate. Each path
+    is reported as a share of both (floor / median time) under ``floors`` in the JSON.
   * Before timing, the kernel and bf16 cases run one release-formulation call in the same
     process and record the final full-resolution flow's mean end-point difference to it
     (``check_vs_release``); the kernel path must agree to float tolerance or the case fails.
@@ -332,9 +339,71 @@ def _onnx_callables(model, size, iters: int, paths: List[str]):
     return calls, info
 
 
+def _floor_kind(path: str) -> str:
+    """Which counted computation a path runs: the release formulation's or raft_msf's, every
+    iteration upsampled or the final one only (the ONNX graph computes the final iteration only)."""
+    release = path.startswith("release")
+    final = path in FINAL_ONLY_PATHS or path in ONNX_PATHS
+    return ("release" if release else "raft_msf") + ("_final" if final else "")
+
+
+def _floor_case(args: Dict, queue) -> None:
+    """The compute floors of one size (benchmarks/compute_floor.py) for each computation the paths run."""
+    import torch
+
+    import compute_floor
+    import raft_msf
+    from raft_msf.model import RAFTMSF, load_config
+    from release import release_formulation
+
+    if args["threads"]:
+        torch.set_num_threads(args["threads"])
+    torch.manual_seed(0)
+    model = RAFTMSF.from_config(load_config(args["config"])).eval()
+    h, w = args["size"]
+    img1, img2, K = _inputs(h, w)
+    floors = {}
+    for kind in sorted({_floor_kind(path) for path in args["paths"]}):
+        formulation = release_formulation if kind.startswith("release") else (
+            lambda: raft_msf.ops.reference_mode(True))
+
+        def call(formulation=formulation, final_only=kind.endswith("_final")):
+            with formulation():
+                return model(img1, img2, K, iters=args["iters"], final_only=final_only)
+
+        floors[kind] = compute_floor.model_floor(call, (h, w))
+    queue.put({"size": [h, w], "threads": torch.get_num_threads(), "floors": floors})
+
+
+def _floor_report(size, paths: List[str], median_s: Dict[str, float], args) -> Dict:
+    """Run the floor case of ``size``, print it and each path's share of it; the JSON entry."""
+    import compute_floor
+
+    floor = _run_case({"size": size, "paths": paths, "iters": args.iters, "threads": args.threads,
+                       "config": args.config, "floor": True})
+    tag = f"{size[0]}x{size[1]}"
+    for kind, f in floor["floors"].items():
+        r = f["rates"]
+        print(f"{tag} floor of {kind}: {f['flops']['total'] / 1e9:.1f} GFLOP counted "
+              f"({', '.join(f'{op} {n / 1e9:.1f}' for op, n in f['flops']['by_op'].items())}); "
+              f"sgemm {r['sgemm_flop_per_s'] / 1e9:.0f} GFLOP/s, conv 3x3 probe {r['conv3x3_flop_per_s'] / 1e9:.0f} GFLOP/s "
+              f"-> peak floor {f['peak_floor_s']:.3f} s; its {f['conv_calls']} convolutions alone "
+              f"({f['distinct_conv_shapes']} shapes) + matmuls -> layers floor {f['layers_floor_s']:.3f} s "
+              f"({f['layers_flop_per_s'] / 1e9:.0f} GFLOP/s)", flush=True)
+    floor["share"] = {}
+    for path in paths:
+        if path in median_s:
+            share = compute_floor.shares(floor["floors"][_floor_kind(path)], median_s[path])
+            floor["share"][path] = {"floor": _floor_kind(path), **share}
+            print(f"{tag} {path}: {median_s[path]:.3f} s = {share['share_of_peak_floor']:.0%} of the float32 peak "
+                  f"floor, {share['share_of_layers_floor']:.0%} of the layers floor ({_floor_kind(path)})", flush=True)
+    return floor
+
+
 def _case_or_error(args: Dict, queue) -> None:
     try:
-        (_interleaved_case if args.get("interleave") else _case)(args, queue)
+        target = _floor_case if args.get("floor") else _interleaved_case if args.get("interleave") else _case
+        target(args, queue)
     except BaseException as exc:  # reported by the parent, which would otherwise wait forever
         queue.put({"error": f"{type(exc).__name__}: {exc}"})
         raise
@@ -399,6 +468,8 @@ def main(argv: List[str] = None) -> int:
     parser.add_argument("--paths", nargs="+", default=["kernel", "bf16", "release"],
                         choices=["kernel", "final", *SNAPSHOT_PATHS, "release", "release_final", "reference", "compiled",
                                  *ONNX_PATHS])
+    parser.add_argument("--no-floor", action="store_true",
+                        help="skip the compute floors (counted FLOPs and this host's rates, compute_floor.py)")
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "model_runtime.json")
     args = parser.parse_args(argv)
     import common  # noqa: F401  (its import marks the run's start for the steal share in the metadata)
@@ -457,8 +528,15 @@ def main(argv: List[str] = None) -> int:
     for size, values in like_for_like.items():
         ratios.append({"size": list(size), "path": "final", "baseline": "release_final",
                        "speedup": round(statistics.median(values), 3), "per_round": values})
+    floors = []
+    if not args.no_floor:
+        for size in sizes:
+            medians = {path: statistics.median(r["median_s"] for r in results
+                                               if tuple(r["size"]) == tuple(size) and r["path"] == path)
+                       for path in args.paths}
+            floors.append(_floor_report(size, list(args.paths), medians, args))
     report = {"benchmark": "model_runtime", "config": args.config, "quick": args.quick, "metadata": _metadata(),
-              "results": results, "ratios": ratios}
+              "results": results, "ratios": ratios, "floors": floors}
     _write_report(args.out, report)
     return 0
 
@@ -493,8 +571,10 @@ def _main_interleaved(args, sizes) -> int:
                   f"median {entry['speedup']:.2f}x over {args.interleave} interleaved rounds {entry['ratio_per_round']}  "
                   f"(median {r['median_s'][path]:.3f} s vs {r['median_s'][ONNX_BASELINE]:.3f} s; "
                   f"export {r['onnx']['export_s']} s, {r['onnx']['versions'][path]})", flush=True)
+    floors = [] if args.no_floor else [_floor_report(r["size"], list(args.paths), r["median_s"], args)
+                                       for r in results]
     report = {"benchmark": "model_runtime", "mode": "interleaved", "config": args.config, "quick": args.quick,
-              "metadata": _metadata(), "results": results, "ratios": ratios}
+              "metadata": _metadata(), "results": results, "ratios": ratios, "floors": floors}
     _write_report(args.out, report)
     return 0
 

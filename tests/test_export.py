@@ -356,7 +356,7 @@ def test_model_runtime_benchmark_times_the_onnx_graph_beside_eager(tmp_path):
     """--paths ... onnxruntime openvino: the exported graph runs in each runtime, checked against the
     release formulation like every path, and gets a ratio per round to the eager "final" call."""
     res = _model_runtime("--quick", "--threads", 1, "--interleave", 2, "--paths", "final", "release", "onnxruntime",
-                         "openvino", "--out", tmp_path / "o.json")
+                         "openvino", "--no-floor", "--out", tmp_path / "o.json")
     assert res.returncode == 0, res.stdout + res.stderr
     assert "onnxruntime vs eager final (both the final iteration only)" in res.stdout
     report = json.loads((tmp_path / "o.json").read_text())

@@ -162,3 +162,43 @@ def test_corr_lookup_benchmark_quick_records_floors(tmp_path):
 def test_corr_lookup_1d_benchmark_quick_records_floors(tmp_path):
     r = _run_quick("corr_lookup_1d.py", tmp_path / "r1.json")
     _check_floor(r["meta"], r["configs"]["quick"]["floor"], ["lookup_fwd_ours", "lookup_fwd_raft"])
+
+
+# ---- benchmarks/compute_floor.py: the model's compute floors ------------------------------------
+import compute_floor  # noqa: E402
+from torch.utils.flop_counter import FlopCounterMode  # noqa: E402
+
+
+@pytest.mark.parametrize("kwargs, in_shape", [
+    (dict(in_channels=3, out_channels=8, kernel_size=7, stride=2, padding=3), (2, 3, 17, 30)),
+    (dict(in_channels=8, out_channels=8, kernel_size=(1, 5), padding=(0, 2)), (1, 8, 9, 13)),
+    (dict(in_channels=8, out_channels=4, kernel_size=3, padding=2, dilation=2, groups=2, bias=False), (1, 8, 11, 7)),
+])
+def test_conv_flops_equals_the_flop_counter(kwargs, in_shape):
+    conv = torch.nn.Conv2d(**kwargs)
+    with torch.no_grad(), FlopCounterMode(display=False) as counter:
+        conv(torch.randn(in_shape))
+    assert compute_floor.Conv.of(in_shape, conv).flops() == counter.get_total_flops()
+
+
+def test_model_floor_records_every_convolution_the_counter_counts():
+    """The layers floor times the convolutions it recorded: they must be exactly those the flop
+    counter counted (a missed one would lower the floor): reused modules per call, functional calls too."""
+    torch.manual_seed(0)
+    shared = torch.nn.Conv2d(4, 4, 3, padding=1)
+    model = torch.nn.Sequential(torch.nn.Conv2d(3, 4, 3, stride=2, padding=1), shared, torch.nn.ReLU(), shared)
+    x = torch.randn(1, 3, 16, 24)
+
+    def call():
+        y = torch.nn.functional.conv2d(model(x), shared.weight[:, :2].contiguous(), None, 1, 1, 1, 2)
+        return y.flatten(2) @ y.flatten(2).transpose(1, 2)  # a matmul: counted, at the sgemm rate
+
+    f = compute_floor.model_floor(call, (16, 24), reps=1)
+    assert f["conv_calls"] == 4 and f["distinct_conv_shapes"] == 3
+    assert f["recorded_conv_flops"] == f["flops"]["by_op"]["convolution"]
+    assert f["flops"]["by_op"]["bmm"] == 2 * 4 * 4 * 96
+    assert f["peak_floor_s"] == pytest.approx(f["flops"]["total"] / f["rates"]["peak_flop_per_s"])
+    assert f["layers_floor_s"] > f["flops"]["by_op"]["bmm"] / f["rates"]["sgemm_flop_per_s"]
+    rates = f["rates"]
+    assert rates["peak_flop_per_s"] == max(rates["sgemm_flop_per_s"], rates["conv3x3_flop_per_s"]) > 0
+    assert compute_floor.shares(f, 2 * f["peak_floor_s"])["share_of_peak_floor"] == 0.5

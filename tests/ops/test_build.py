@@ -108,7 +108,7 @@ def test_model_runtime_benchmark_quick_runs_with_the_compiled_path(tmp_path):
     """benchmarks/model_runtime.py --quick: the kernel and torch.compile'd paths are checked against the
     release formulation before they are timed (the script fails otherwise), and the ratios are printed."""
     out = _run_benchmark("model_runtime.py", "--quick", "--threads", 2, "--paths", "kernel", "compiled", "release",
-                         "--out", tmp_path / "t.json", timeout=900)
+                         "--no-floor", "--out", tmp_path / "t.json", timeout=900)
     assert "kernel vs release formulation" in out and "compiled vs release formulation" in out
     report = json.loads((tmp_path / "t.json").read_text())
     compiled = [r for r in report["results"] if r["path"] == "compiled"]
@@ -119,7 +119,7 @@ def test_model_runtime_benchmark_quick_runs_with_the_compiled_path(tmp_path):
 def test_model_runtime_benchmark_rounds_report_per_round_ratios(tmp_path):
     """--rounds repeats the sweep; each round's paths run back to back and give one ratio, the median is reported."""
     out = _run_benchmark("model_runtime.py", "--quick", "--threads", 1, "--rounds", 2, "--paths", "kernel", "release",
-                         "--out", tmp_path / "r.json", timeout=900)
+                         "--no-floor", "--out", tmp_path / "r.json", timeout=900)
     assert "(round 2 of 2)" in out and "over 2 rounds" in out
     report = json.loads((tmp_path / "r.json").read_text())
     assert sorted(r["round"] for r in report["results"]) == [0, 0, 1, 1]
@@ -150,6 +150,23 @@ def test_model_runtime_benchmark_interleaved_rounds(tmp_path):
         assert min(per_round) <= result["speedup_vs_release"][path] <= max(per_round)
         assert result["check_vs_release"][path]["flow_epe_vs_release_px"] <= 1e-3 * result["check_vs_release"][path][
             "flow_mean_magnitude_px"]
+    # the compute floors (benchmarks/compute_floor.py): one per computation the paths run, each path a share of its own
+    (floor,) = report["floors"]
+    assert floor["size"] == result["size"] and set(floor["floors"]) == {"raft_msf", "raft_msf_final", "release",
+                                                                          "release_final"}
+    for kind, f in floor["floors"].items():
+        assert f["recorded_conv_flops"] == pytest.approx(f["flops"]["by_op"]["convolution"], rel=1e-9)
+        assert f["flops"]["total"] == pytest.approx(sum(f["flops"]["by_op"].values()), rel=1e-9)
+        assert f["peak_floor_s"] == pytest.approx(f["flops"]["total"] / f["rates"]["peak_flop_per_s"], rel=1e-9)
+    every, final = floor["floors"]["raft_msf"], floor["floors"]["raft_msf_final"]
+    assert every["flops"]["total"] > final["flops"]["total"] and every["conv_calls"] > final["conv_calls"]
+    for path in ("kernel", "final", "release", "release_final"):
+        kind = {"kernel": "raft_msf", "final": "raft_msf_final"}.get(path, path)
+        share = floor["share"][path]
+        assert share["floor"] == kind
+        assert share["share_of_peak_floor"] == pytest.approx(
+            floor["floors"][kind]["peak_floor_s"] / result["median_s"][path], abs=1e-3)
+        assert f"{path}: " in out and "of the float32 peak floor" in out
     root = Path(raft_msf.__file__).resolve().parents[1]
     bad = subprocess.run([sys.executable, str(root / "benchmarks" / "model_runtime.py"), "--quick", "--interleave", "2",
                           "--paths", "kernel"], capture_output=True, text=True, timeout=120, cwd=root)

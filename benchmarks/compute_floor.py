@@ -1,0 +1,145 @@
+"""Compute floors of the model's inference: its counted FLOPs and the host's float32 rates for them.
+
+A call's floor is the time its counted FLOPs (convolutions and matrix products, from
+``torch.utils.flop_counter`` on the pure-torch formulation) take at rates measured on this host in
+the same run. Two floors, both float32 and with torch's threads:
+
+- ``peak``: every FLOP at the best of two probes: a 2048x2048 sgemm and a 128->128 3x3
+  convolution over a half-resolution map (channels-last, oneDNN). No real layer mix runs faster
+  on this host, so a path's ``share_of_peak_floor`` (floor / its time) is at most 1 in practice.
+- ``layers``: each of the call's convolutions (recorded at the aten level) timed alone at its own shape (channels-last input
+  and weight, no autograd), times the number of calls, plus the matrix products at the sgemm rate:
+  what the layers cost with nothing else in the call (no glue, no correlation lookups, no
+  upsampling). Small 1/8-resolution convolutions run far below the peak rate; this floor says how
+  much of a path's time is the convolutions themselves.
+
+Elementwise work (activations, the lookups, the warps, the upsampling) is not counted: it is
+bandwidth-bound, and benchmarks/bandwidth.py floors the lookups.
+"""
+
+from __future__ import annotations
+
+import collections
+import time
+from typing import Callable, Dict, List, NamedTuple, Tuple
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+from torch.utils._python_dispatch import TorchDispatchMode
+from torch.utils.flop_counter import FlopCounterMode
+
+#: Side of the square sgemm probe (its operands, 16 MiB each, stream from L3/DRAM like the big layers).
+SGEMM_N = 2048
+#: Channels of the convolution probe: the encoders' widest full-width layers and the update block's GRU.
+PROBE_CHANNELS = 128
+#: Timed repetitions per measurement, after one warm-up call; the fastest counts (a floor is what
+#: the host can do, and noise only ever adds time).
+REPS = 7
+
+
+def _best_time(fn: Callable[[], object], reps: int = REPS) -> float:
+    fn()
+    times = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return min(times)
+
+
+def count_flops(call: Callable[[], object]) -> Dict[str, float]:
+    """FLOPs of ``call()`` by aten op (``flop_counter``'s rule: 2 per multiply-add), and their total."""
+    with torch.no_grad(), FlopCounterMode(display=False) as counter:
+        call()
+    by_op = {str(op).replace("aten.", ""): float(n) for op, n in counter.get_flop_counts()["Global"].items()}
+    return {"total": float(counter.get_total_flops()), "by_op": by_op}
+
+
+class Conv(NamedTuple):
+    """One 2-D convolution call: shapes and hyper-parameters."""
+    in_shape: Tuple[int, ...]
+    weight_shape: Tuple[int, ...]
+    bias: bool
+    stride: Tuple[int, int]
+    padding: Tuple[int, int]
+    dilation: Tuple[int, int]
+    groups: int
+
+    @classmethod
+    def of(cls, in_shape: Tuple[int, ...], conv: nn.Conv2d) -> "Conv":
+        return cls(tuple(in_shape), tuple(conv.weight.shape), conv.bias is not None, tuple(conv.stride),
+                   tuple(conv.padding), tuple(conv.dilation), conv.groups)
+
+    def flops(self) -> float:
+        """FLOPs of the call (2 per multiply-add, as flop_counter counts)."""
+        n, _, h, w = self.in_shape
+        out_c, in_per_group, kh, kw = self.weight_shape
+        oh = (h + 2 * self.padding[0] - self.dilation[0] * (kh - 1) - 1) // self.stride[0] + 1
+        ow = (w + 2 * self.padding[1] - self.dilation[1] * (kw - 1) - 1) // self.stride[1] + 1
+        return 2.0 * n * oh * ow * out_c * in_per_group * kh * kw
+
+    def best_time(self, reps: int = REPS) -> float:
+        """Best seconds of the call alone: channels-last input and weight, no autograd."""
+        x = torch.randn(self.in_shape).contiguous(memory_format=torch.channels_last)
+        weight = torch.randn(self.weight_shape).contiguous(memory_format=torch.channels_last)
+        bias = torch.randn(self.weight_shape[0]) if self.bias else None
+        with torch.no_grad():
+            return _best_time(lambda: F.conv2d(x, weight, bias, self.stride, self.padding, self.dilation, self.groups),
+                              reps)
+
+
+class _RecordConvolutions(TorchDispatchMode):
+    """Record the arguments of every aten convolution run while active (modules or functional calls)."""
+
+    def __init__(self):
+        super().__init__()
+        self.calls: List[Tuple] = []
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        if func is torch.ops.aten.convolution.default:
+            x, weight, bias, stride, padding, dilation, transposed, output_padding, groups = args
+            if transposed:
+                raise NotImplementedError("compute_floor counts plain convolutions only, got a transposed one")
+            self.calls.append(Conv(tuple(x.shape), tuple(weight.shape), bias is not None, tuple(stride),
+                                   tuple(padding), tuple(dilation), groups))
+        return func(*args, **(kwargs or {}))
+
+
+def peak_rates(size: Tuple[int, int], reps: int = REPS) -> Dict[str, float]:
+    """Float32 FLOP/s of the two probes: a SGEMM_N^2 sgemm and a PROBE_CHANNELS 3x3 conv at H/2 x W/2."""
+    a, b = torch.randn(SGEMM_N, SGEMM_N), torch.randn(SGEMM_N, SGEMM_N)
+    sgemm = 2.0 * SGEMM_N**3 / _best_time(lambda: a @ b, reps)
+    shape = (1, PROBE_CHANNELS, size[0] // 2, size[1] // 2)
+    probe = Conv(shape, (PROBE_CHANNELS, PROBE_CHANNELS, 3, 3), True, (1, 1), (1, 1), (1, 1), 1)
+    conv = probe.flops() / probe.best_time(reps)
+    return {"sgemm_flop_per_s": sgemm, "conv3x3_flop_per_s": conv, "peak_flop_per_s": max(sgemm, conv),
+            "sgemm_n": SGEMM_N, "conv_probe_shape": list(shape), "threads": torch.get_num_threads()}
+
+
+def model_floor(call: Callable[[], object], size: Tuple[int, int], reps: int = REPS) -> Dict[str, object]:
+    """Counted FLOPs of ``call()`` (a model call in its pure-torch formulation), the host's rates and
+    the two floors in seconds. The convolutions are recorded during a second call."""
+    flops = count_flops(call)
+    recorder = _RecordConvolutions()
+    with torch.no_grad(), recorder:
+        call()
+    counts = collections.Counter(recorder.calls)
+    layer_s = sum(n * conv.best_time(reps) for conv, n in counts.items())
+    rates = peak_rates(size, reps)
+    matmul_flops = flops["total"] - flops["by_op"].get("convolution", 0.0)
+    layers_floor = layer_s + matmul_flops / rates["sgemm_flop_per_s"]
+    return {
+        "flops": flops, "rates": rates,
+        "conv_calls": len(recorder.calls), "distinct_conv_shapes": len(counts),
+        "recorded_conv_flops": sum(conv.flops() for conv in recorder.calls),
+        "peak_floor_s": flops["total"] / rates["peak_flop_per_s"],
+        "layers_floor_s": layers_floor,
+        "layers_flop_per_s": flops["total"] / layers_floor,
+    }
+
+
+def shares(floor: Dict[str, object], seconds: float) -> Dict[str, float]:
+    """A path's time against the floors: floor / time (1 = at the floor)."""
+    return {"share_of_peak_floor": round(floor["peak_floor_s"] / seconds, 3),
+            "share_of_layers_floor": round(floor["layers_floor_s"] / seconds, 3)}
