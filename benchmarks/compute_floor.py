@@ -5,10 +5,11 @@ A call's floor is the time its counted FLOPs (convolutions and matrix products, 
 the same run. Two floors, both float32 and with torch's threads:
 
 - ``peak``: every FLOP at the best of two probes: a 2048x2048 sgemm and a 128->128 3x3
-  convolution over a half-resolution map (channels-last, oneDNN). No real layer mix runs faster
-  on this host, so a path's ``share_of_peak_floor`` (floor / its time) is at most 1 in practice.
-- ``layers``: each of the call's convolutions (recorded at the aten level) timed alone at its own shape (channels-last input
-  and weight, no autograd), times the number of calls, plus the matrix products at the sgemm rate:
+  convolution over a 128x416 map (channels-last, oneDNN). A real layer mix seldom runs faster on
+  the host, so a path's ``share_of_peak_floor`` (floor / its time) is at most about 1.
+- ``layers``: each of the call's convolutions (recorded at the aten level) timed alone at its own
+  shape (channels-last input and weight, no autograd), times the number of calls, plus the matrix
+  products at the sgemm rate:
   what the layers cost with nothing else in the call (no glue, no correlation lookups, no
   upsampling). Small 1/8-resolution convolutions run far below the peak rate; this floor says how
   much of a path's time is the convolutions themselves.
@@ -33,6 +34,10 @@ from torch.utils.flop_counter import FlopCounterMode
 SGEMM_N = 2048
 #: Channels of the convolution probe: the encoders' widest full-width layers and the update block's GRU.
 PROBE_CHANNELS = 128
+#: Map of the convolution probe: 1/2 of 256x832, the size of the encoders' first layers. Fixed, so that
+#: the peak is the host's, whatever size is timed (bigger maps ran slower: 402 against 516 GFLOP/s at
+#: 188x624 on the AMD EPYC Zen 5 host).
+PROBE_HW = (128, 416)
 #: Timed repetitions per measurement, after one warm-up call; the fastest counts (a floor is what
 #: the host can do, and noise only ever adds time).
 REPS = 7
@@ -106,18 +111,18 @@ class _RecordConvolutions(TorchDispatchMode):
         return func(*args, **(kwargs or {}))
 
 
-def peak_rates(size: Tuple[int, int], reps: int = REPS) -> Dict[str, float]:
-    """Float32 FLOP/s of the two probes: a SGEMM_N^2 sgemm and a PROBE_CHANNELS 3x3 conv at H/2 x W/2."""
+def peak_rates(reps: int = REPS) -> Dict[str, float]:
+    """Float32 FLOP/s of the two probes: a SGEMM_N^2 sgemm and a PROBE_CHANNELS 3x3 conv over PROBE_HW."""
     a, b = torch.randn(SGEMM_N, SGEMM_N), torch.randn(SGEMM_N, SGEMM_N)
     sgemm = 2.0 * SGEMM_N**3 / _best_time(lambda: a @ b, reps)
-    shape = (1, PROBE_CHANNELS, size[0] // 2, size[1] // 2)
+    shape = (1, PROBE_CHANNELS, *PROBE_HW)
     probe = Conv(shape, (PROBE_CHANNELS, PROBE_CHANNELS, 3, 3), True, (1, 1), (1, 1), (1, 1), 1)
     conv = probe.flops() / probe.best_time(reps)
     return {"sgemm_flop_per_s": sgemm, "conv3x3_flop_per_s": conv, "peak_flop_per_s": max(sgemm, conv),
             "sgemm_n": SGEMM_N, "conv_probe_shape": list(shape), "threads": torch.get_num_threads()}
 
 
-def model_floor(call: Callable[[], object], size: Tuple[int, int], reps: int = REPS) -> Dict[str, object]:
+def model_floor(call: Callable[[], object], reps: int = REPS) -> Dict[str, object]:
     """Counted FLOPs of ``call()`` (a model call in its pure-torch formulation), the host's rates and
     the two floors in seconds. The convolutions are recorded during a second call."""
     flops = count_flops(call)
@@ -126,7 +131,7 @@ def model_floor(call: Callable[[], object], size: Tuple[int, int], reps: int = R
         call()
     counts = collections.Counter(recorder.calls)
     layer_s = sum(n * conv.best_time(reps) for conv, n in counts.items())
-    rates = peak_rates(size, reps)
+    rates = peak_rates(reps)
     matmul_flops = flops["total"] - flops["by_op"].get("convolution", 0.0)
     layers_floor = layer_s + matmul_flops / rates["sgemm_flop_per_s"]
     return {

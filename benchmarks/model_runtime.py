@@ -43,7 +43,7 @@ Method:
     the FLOPs of each computation the paths run (raft_msf's pure-torch formulation, every iteration
     upsampled or the final one only; the release formulation) and measures this host's float32
     rates (benchmarks/compute_floor.py): the ``peak`` floor is the counted FLOPs at the best of a
-    2048^2 sgemm and a 128->128 3x3 convolution at H/2 x W/2, the ``layers`` floor the model's
+    2048^2 sgemm and a 128->128 3x3 convolution over a 128x416 map, the ``layers`` floor the model's
     convolutions each timed alone at its own shape plus the matmuls at the sgemm rate. Each path
     is reported as a share of both (floor / median time) under ``floors`` in the JSON.
   * Before timing, the kernel and bf16 cases run one release-formulation call in the same
@@ -371,7 +371,7 @@ def _floor_case(args: Dict, queue) -> None:
             with formulation():
                 return model(img1, img2, K, iters=args["iters"], final_only=final_only)
 
-        floors[kind] = compute_floor.model_floor(call, (h, w))
+        floors[kind] = compute_floor.model_floor(call)
     queue.put({"size": [h, w], "threads": torch.get_num_threads(), "floors": floors})
 
 

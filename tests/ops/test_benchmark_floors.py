@@ -193,7 +193,7 @@ def test_model_floor_records_every_convolution_the_counter_counts():
         y = torch.nn.functional.conv2d(model(x), shared.weight[:, :2].contiguous(), None, 1, 1, 1, 2)
         return y.flatten(2) @ y.flatten(2).transpose(1, 2)  # a matmul: counted, at the sgemm rate
 
-    f = compute_floor.model_floor(call, (16, 24), reps=1)
+    f = compute_floor.model_floor(call, reps=1)
     assert f["conv_calls"] == 4 and f["distinct_conv_shapes"] == 3
     assert f["recorded_conv_flops"] == f["flops"]["by_op"]["convolution"]
     assert f["flops"]["by_op"]["bmm"] == 2 * 4 * 4 * 96
