@@ -24,6 +24,7 @@ from __future__ import annotations
 import contextlib
 import copy
 import functools
+import warnings
 from typing import Any, ContextManager, Dict, Optional, Tuple
 
 import torch
@@ -109,6 +110,12 @@ def _snapshot_copy(model: RAFTMSF) -> RAFTMSF:
     return snapshot
 
 
+#: Said when a bf16 snapshot is asked for on a CPU without bf16 matrix units: it runs emulated.
+NO_NATIVE_BF16_WARNING = (
+    "optimize: this CPU has no native bf16 matrix units (AMX-BF16 or AVX512-BF16), so the bf16 snapshot "
+    "runs emulated and is usually far slower than float32 here; pass dtype=torch.float32 for speed")
+
+
 def _choose_precision(model: RAFTMSF, device: torch.device, dtype: Optional[torch.dtype]) -> Precision:
     if dtype not in (None, torch.float32, torch.bfloat16):
         raise ValueError(f"dtype must be None, torch.float32 or torch.bfloat16, got {dtype}")
@@ -117,11 +124,12 @@ def _choose_precision(model: RAFTMSF, device: torch.device, dtype: Optional[torc
             raise ValueError(f"dtype=torch.bfloat16 snapshots are CPU only (the model is on {device}); "
                              "use dtype=None (the model's autocast) or torch.float32")
         return "float32" if dtype == torch.float32 or not model.config.mixed_precision else "autocast"
-    if dtype is not None:
-        return "float32" if dtype == torch.float32 else "bfloat16"
-    if not model.config.mixed_precision:
+    if dtype == torch.float32 or (dtype is None and not model.config.mixed_precision):
         return "float32"
-    return "bfloat16" if cpu_has_native_bf16() else "autocast"
+    if cpu_has_native_bf16():
+        return "bfloat16"
+    warnings.warn(NO_NATIVE_BF16_WARNING, stacklevel=4)
+    return "bfloat16" if dtype == torch.bfloat16 else "autocast"
 
 
 class InferenceModel(RAFTMSF):
@@ -247,8 +255,8 @@ def optimize(model: RAFTMSF, dtype: Optional[torch.dtype] = None) -> InferenceMo
         model: an eval-mode float32 :class:`RAFTMSF`, on one device, without forward hooks.
         dtype: None (float32; bfloat16 for a ``mixed_precision`` model on a CPU with native bf16
             matrix units, AMX-BF16 or AVX512-BF16, and that model's autocast elsewhere),
-            ``torch.float32`` or ``torch.bfloat16`` (CPU only; without native bf16 units it runs,
-            slowly).
+            ``torch.float32`` or ``torch.bfloat16`` (CPU only). A bf16 snapshot on a CPU without
+            native bf16 units runs emulated, usually far slower than float32, and warns so.
 
     Returns:
         :class:`InferenceModel`, on the model's device.

@@ -8,6 +8,7 @@ what it cannot snapshot.
 
 import copy
 import io
+import warnings
 from unittest import mock
 
 import pytest
@@ -129,11 +130,29 @@ def test_default_precision_follows_the_config_and_the_cpu(monkeypatch):
     monkeypatch.setattr(frozen_module, "cpu_has_native_bf16", lambda: True)
     assert optimize(mixed).precision == "bfloat16"
     monkeypatch.setattr(frozen_module, "cpu_has_native_bf16", lambda: False)
-    snap = optimize(mixed)
+    with pytest.warns(UserWarning, match="runs emulated"):
+        snap = optimize(mixed)
     assert snap.precision == "autocast"  # the model's own bf16 autocast, as the plain model runs
     pair = _pair(1)
     _close(snap(*pair, iters=2), _plain(mixed, *pair, iters=2), rtol=0.0, atol=1e-5)
     assert optimize(mixed, dtype=torch.float32).precision == "float32"
+
+
+def test_bf16_without_native_units_warns_that_it_runs_emulated(monkeypatch):
+    """A bf16 snapshot on a CPU without AMX-BF16 / AVX512-BF16 works but is slow: optimize says so."""
+    mixed = tiny_model(mixed_precision=True).eval()
+    monkeypatch.setattr(frozen_module, "cpu_has_native_bf16", lambda: False)
+    with pytest.warns(UserWarning, match="no native bf16 matrix units"):
+        assert optimize(mixed).precision == "autocast"
+    with pytest.warns(UserWarning, match="pass dtype=torch.float32"):
+        assert optimize(tiny_model().eval(), dtype=torch.bfloat16).precision == "bfloat16"
+    monkeypatch.setattr(frozen_module, "cpu_has_native_bf16", lambda: True)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # native units, or float32: nothing to say
+        assert optimize(mixed).precision == "bfloat16"
+        assert optimize(mixed, dtype=torch.float32).precision == "float32"
+        monkeypatch.setattr(frozen_module, "cpu_has_native_bf16", lambda: False)
+        assert optimize(tiny_model().eval()).precision == "float32"
 
 
 @pytest.mark.skipif(not packing_available(), reason="this torch build has no oneDNN packing ops")
@@ -191,6 +210,12 @@ def test_a_snapshot_does_not_follow_the_original_and_a_new_one_does():
 def test_pruning_weight_norm_and_parametrizations_are_baked_in():
     model = tiny_model().eval()
     prune.l1_unstructured(model.update_block.disp_head[0], "weight", amount=0.5)
+    # a pruned convolution whose batch norm the snapshot folds into it: a pruning hook left in the
+    # snapshot would recompute the weight from weight_orig * mask and lose the folded scale
+    prune.l1_unstructured(model.cnet.conv1, "weight", amount=0.3)
+    with torch.no_grad():
+        model.cnet.norm1.running_mean.uniform_(-0.2, 0.2)
+        model.cnet.norm1.running_var.uniform_(0.5, 2.0)
     nn.utils.weight_norm(model.update_block.sf_head[2])
 
     class Scale(nn.Module):

@@ -312,3 +312,40 @@ mutants:
     replacement: "n1 = v1"
     tests: [tests/eval/test_metrics.py, tests/eval/test_evaluator.py]
     note: D1-noc counted over the occ mask
+  # ---- the frozen inference snapshot (issue 27) ---------------------------------------------
+  - id: snapshot_shares_the_original
+    file: raft_msf/model/frozen.py
+    original: "    snapshot = copy.deepcopy(model, memo)\n"
+    replacement: "    snapshot = model\n"
+    tests: [tests/model/test_frozen.py]
+    note: the snapshot converts the original's modules in place instead of a copy, and follows later changes
+  - id: snapshot_pruning_not_baked_in
+    file: raft_msf/model/frozen.py
+    original: "                prune.remove(module, hook._tensor_name)\n"
+    replacement: "                pass\n"
+    tests: [tests/model/test_frozen.py]
+    note: a pruned convolution's mask is not made permanent in the snapshot
+  - id: snapshot_accepts_training_mode
+    file: raft_msf/model/frozen.py
+    original: "        if training:\n            raise ValueError(f\"optimize needs a model in eval mode"
+    replacement: "        if False:\n            raise ValueError(f\"optimize needs a model in eval mode"
+    tests: [tests/model/test_frozen.py]
+    note: optimize snapshots a model whose batch norms are in training mode
+  - id: snapshot_default_ignores_mixed_precision
+    file: raft_msf/model/frozen.py
+    original: "    if dtype == torch.float32 or (dtype is None and not model.config.mixed_precision):\n"
+    replacement: "    if dtype == torch.float32 or dtype is None:\n"
+    tests: [tests/model/test_frozen.py]
+    note: a mixed_precision model's default snapshot runs float32
+  - id: snapshot_not_frozen_against_moves
+    file: raft_msf/model/frozen.py
+    original: "        if probe.device != self.device or probe.dtype != torch.float32:\n"
+    replacement: "        if False:\n"
+    tests: [tests/model/test_frozen.py]
+    note: .to(dtype) / .double() on a snapshot silently does nothing instead of refusing
+  - id: fold_batch_norm_ignores_running_mean
+    file: raft_msf/model/encoder.py
+    original: "bias = -norm.running_mean * scale if conv.bias is None else (conv.bias - norm.running_mean) * scale"
+    replacement: "bias = 0 * scale if conv.bias is None else conv.bias * scale"
+    tests: [tests/model/test_encoder.py, tests/model/test_frozen.py]
+    note: the folded convolution drops the batch norm's running mean
