@@ -1,5 +1,5 @@
-"""The README's "Semantics" list, sentence by sentence: every sentence S1..S11 has tests here or
-names the tests elsewhere that check it, and the README holds exactly these sentences."""
+"""The ops' semantics list of docs/ops.md, sentence by sentence: every sentence S1..S11 has tests here
+or names the tests elsewhere that check it, and docs/ops.md holds exactly these sentences."""
 
 from __future__ import annotations
 
@@ -16,7 +16,7 @@ import raft_msf.ops as ops
 from tests._testing import pixel_grid
 
 F64 = torch.float64
-README = Path(__file__).resolve().parents[2] / "README.md"
+SEMANTICS_DOC = Path(__file__).resolve().parents[2] / "docs" / "ops.md"
 
 # sentence -> the tests that check it ("module::function"; this module's own tests included)
 CHECKED_BY = {
@@ -49,15 +49,15 @@ CHECKED_BY = {
 }
 
 
-def _readme_sentences():
-    text = README.read_text()
+def _documented_sentences():
+    text = SEMANTICS_DOC.read_text()
     start = text.index("<!-- semantics -->")
     end = text.index("<!-- /semantics -->")
     return re.findall(r"^- \*\*(S\d+)\b", text[start:end], flags=re.M)
 
 
-def test_readme_semantics_sentences_are_each_checked():
-    assert _readme_sentences() == list(CHECKED_BY), "README Semantics sentences and CHECKED_BY disagree"
+def test_documented_semantics_sentences_are_each_checked():
+    assert _documented_sentences() == list(CHECKED_BY), "docs/ops.md semantics sentences and CHECKED_BY disagree"
     for sentence, tests in CHECKED_BY.items():
         for ref in tests:
             module, name = ref.split("::")
