@@ -6,7 +6,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from raft_msf.ops import corr_pyramid, reference, reference_mode
+from raft_msf.ops import corr_pyramid, cpu_capability_scope, reference, reference_mode, supported_cpu_capabilities
 from tests._testing import assert_close, gradcheck64
 
 
@@ -117,3 +117,37 @@ class TestCorrPyramid:
     def test_cpp_errors(self, args, match):
         with pytest.raises(RuntimeError, match=match):
             torch.ops.raft_msf.corr_pyramid(*args)
+
+
+class TestCorrPyramidGemmIsa:
+    """Every ISA copy of the float32 level-0 GEMM (csrc/ops/cpu/isa/corr_gemm_isa.h) against float64.
+
+    The shapes cover the tile tails of every copy (H1*W1 and H2*W2 not multiples of 4, 6, 8 rows or
+    8, 16, 32 columns), one channel, more channels than a packed panel's cache budget, more rows than
+    one pooled block, a batch, and channels-last inputs."""
+
+    SHAPES = [(1, 1, 1, 1, 1, 1), (1, 3, 5, 7, 3, 11), (2, 9, 9, 13, 10, 7), (1, 300, 3, 5, 6, 9),
+              (1, 16, 19, 23, 17, 21), (2, 32, 12, 40, 16, 48)]
+
+    @pytest.mark.parametrize("shape", SHAPES)
+    @pytest.mark.parametrize("permuted", [False, True])
+    def test_every_copy_matches_float64(self, shape, permuted):
+        f1, f2 = _fmaps(*shape, permuted=permuted)
+        levels = 2 if min(shape[4], shape[5]) >= 2 else 1
+        ref = reference.corr_pyramid(f1.double(), f2.double(), levels, scale=0.3)
+        for cap in supported_cpu_capabilities():
+            with cpu_capability_scope(cap):
+                out = corr_pyramid(f1, f2, levels, scale=0.3)
+            for o, r in zip(out, ref):
+                assert o.dtype == torch.float32 and o.shape == r.shape
+                assert_close(o, r.float(), msg=f"{cap} copy")
+
+    def test_every_copy_has_the_same_bits_on_1_and_2_threads(self, num_threads):
+        f1, f2 = _fmaps(2, 40, 13, 29, 11, 37)
+        for cap in supported_cpu_capabilities():
+            with cpu_capability_scope(cap):
+                torch.set_num_threads(2)
+                a = corr_pyramid(f1, f2, 3)
+                torch.set_num_threads(1)
+                b = corr_pyramid(f1, f2, 3)
+            assert all(torch.equal(x, y) for x, y in zip(a, b)), cap

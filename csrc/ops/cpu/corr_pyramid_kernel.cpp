@@ -1,7 +1,7 @@
 // CPU kernels of corr_pyramid and _corr_pyramid_backward (contracts: ../corr_ops.h).
 //
-// Forward: level 0 by one GEMM per batch element, then the rows pooled into the coarser levels
-// in parallel.
+// Forward: level 0 by one GEMM per batch element (float32: this project's, isa/corr_gemm_isa.h;
+// float64: the BLAS), then the rows pooled into the coarser levels in parallel.
 // Backward: by linearity level l = scale * fmap1^T pool_l(fmap2), so each level's gradient is
 // formed from its own level only; no level-0-sized gradient is ever formed.
 // The backward uses no BLAS: batched and in-parallel-region GEMMs change bits with the thread
@@ -13,9 +13,12 @@
 #include <torch/library.h>
 
 #include <algorithm>
+#include <vector>
 
-#include "corr_kernel_common.h"
 #include "checks.h"
+#include "corr_kernel_common.h"
+#include "isa/corr_gemm_isa.h"
+#include "isa/cpu_capability.h"
 
 namespace raft_msf {
 namespace {
@@ -63,6 +66,62 @@ void pool_rows(const std::vector<scalar_t*>& levels, const std::vector<int64_t>&
   }
 }
 
+// The entry points of the active ISA copy of the correlation GEMM.
+struct CorrGemm {
+  isa::CorrGemmTile (*tile)();
+  void (*pack_a)(const isa::CorrGemmProblem&, int64_t, int64_t, float*);
+  void (*pack_b)(const isa::CorrGemmProblem&, int64_t, int64_t, float*);
+  void (*rows)(const isa::CorrGemmProblem&, const float*, const float*, int64_t, int64_t);
+};
+
+CorrGemm active_corr_gemm() {
+  switch (isa::active_capability()) {
+#if defined(RAFT_MSF_X86_ISA_KERNELS)
+    case isa::Capability::avx512:
+      return {isa::avx512::corr_gemm_tile, isa::avx512::corr_gemm_pack_a, isa::avx512::corr_gemm_pack_b,
+              isa::avx512::corr_gemm_rows};
+    case isa::Capability::avx2:
+      return {isa::avx2::corr_gemm_tile, isa::avx2::corr_gemm_pack_a, isa::avx2::corr_gemm_pack_b,
+              isa::avx2::corr_gemm_rows};
+#endif
+    default:
+      return {isa::baseline::corr_gemm_tile, isa::baseline::corr_gemm_pack_a, isa::baseline::corr_gemm_pack_b,
+              isa::baseline::corr_gemm_rows};
+  }
+}
+
+// Rows of level0 per block that is computed and then pooled while in cache.
+constexpr int64_t kPoolBlockRows = 64;
+
+// Level 0 of one image, f1 (C, HW1) and f2 (C, HW2) contiguous, into levels[0] rows
+// [row0, row0 + HW1), and those rows pooled into the coarser levels.
+void level0_f32(const at::Tensor& f1, const at::Tensor& f2, float scale, const std::vector<float*>& levels,
+                const std::vector<int64_t>& hs, const std::vector<int64_t>& ws, int64_t row0) {
+  const CorrGemm gemm = active_corr_gemm();
+  const isa::CorrGemmTile tile = gemm.tile();
+  isa::CorrGemmProblem p{};
+  p.a = f1.const_data_ptr<float>();
+  p.b = f2.const_data_ptr<float>();
+  p.depth = f1.size(0);
+  p.m = f1.size(1);
+  p.n = f2.size(1);
+  p.scale = scale;
+  p.c = levels[0] + row0 * p.n;
+  const int64_t a_panels = (p.m + tile.mr - 1) / tile.mr, b_panels = (p.n + tile.nr - 1) / tile.nr;
+  std::vector<float> packed_a(static_cast<size_t>(a_panels * tile.mr * p.depth));
+  std::vector<float> packed_b(static_cast<size_t>(b_panels * tile.nr * p.depth));
+  at::parallel_for(0, a_panels, 16, [&](int64_t b, int64_t e) { gemm.pack_a(p, b, e, packed_a.data()); });
+  at::parallel_for(0, b_panels, 16, [&](int64_t b, int64_t e) { gemm.pack_b(p, b, e, packed_b.data()); });
+  const int64_t block = std::max<int64_t>(1, kPoolBlockRows / tile.mr);
+  at::parallel_for(0, a_panels, block, [&](int64_t begin, int64_t end) {
+    for (int64_t s = begin; s < end; s += block) {
+      const int64_t e = std::min(end, s + block);
+      gemm.rows(p, packed_a.data(), packed_b.data(), s, e);
+      if (levels.size() > 1) pool_rows<float>(levels, hs, ws, row0 + s * tile.mr, row0 + std::min(p.m, e * tile.mr));
+    }
+  });
+}
+
 std::vector<at::Tensor> corr_pyramid_cpu(const at::Tensor& fmap1, const at::Tensor& fmap2, int64_t num_levels,
                                          double scale) {
   check_fmaps(fmap1, fmap2, num_levels);
@@ -77,14 +136,21 @@ std::vector<at::Tensor> corr_pyramid_cpu(const at::Tensor& fmap1, const at::Tens
     out.push_back(corr::empty_big({N, hs.back(), ws.back()}, fmap1.options()));
   }
   if (N == 0) return out;
-  // Level 0 = scale * fmap1^T fmap2: one GEMM per batch element, called from this thread (a
-  // transposed view of fmap1, no copy). The BLAS splits the output among its threads, never a
-  // sum (so the bits do not depend on the thread count: tests/ops/test_regressions.py); a GEMM
-  // called inside a parallel region takes another code path, with other bits. Then the rows are
-  // pooled into all coarser levels in parallel.
+  // Level 0 = scale * fmap1^T fmap2, one GEMM per batch element. float32: this project's GEMM
+  // (isa/corr_gemm_isa.h), its rows pooled into the coarser levels block by block while they are
+  // still in cache; float64: the BLAS from this thread (it splits the output among its threads,
+  // never a sum), then the rows pooled in parallel. Either way the bits do not depend on the
+  // thread count (tests/ops/test_regressions.py).
   const int64_t HW1 = H1 * W1, HW2 = H2 * W2;
-  const at::Tensor f1 = fmap1.reshape({B, C, HW1});
-  const at::Tensor f2 = fmap2.reshape({B, C, HW2});
+  const at::Tensor f1 = fmap1.contiguous().view({B, C, HW1});
+  const at::Tensor f2 = fmap2.contiguous().view({B, C, HW2});
+  if (fmap1.scalar_type() == at::kFloat) {
+    std::vector<float*> ptrs;
+    for (auto& t : out) ptrs.push_back(t.mutable_data_ptr<float>());
+    for (int64_t b = 0; b < B; ++b)
+      level0_f32(f1.select(0, b), f2.select(0, b), static_cast<float>(scale), ptrs, hs, ws, b * HW1);
+    return out;
+  }
   at::Tensor level0 = out[0].view({B, HW1, HW2});
   for (int64_t b = 0; b < B; ++b) {
     at::Tensor dst = level0.select(0, b);
