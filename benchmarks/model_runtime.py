@@ -380,7 +380,7 @@ def _floor_report(size, paths: List[str], median_s: Dict[str, float], args) -> D
     import compute_floor
 
     floor = _run_case({"size": size, "paths": paths, "iters": args.iters, "threads": args.threads,
-                       "config": args.config, "floor": True})
+                       "config": args.config, "floor": True, "malloc": args.malloc})
     tag = f"{size[0]}x{size[1]}"
     for kind, f in floor["floors"].items():
         r = f["rates"]
@@ -402,6 +402,10 @@ def _floor_report(size, paths: List[str], median_s: Dict[str, float], args) -> D
 
 def _case_or_error(args: Dict, queue) -> None:
     try:
+        if args.get("malloc", "keep") == "keep":
+            from raft_msf.ops import keep_freed_memory
+
+            keep_freed_memory()  # as the raft-msf commands do; every path of the process alike
         target = _floor_case if args.get("floor") else _interleaved_case if args.get("interleave") else _case
         target(args, queue)
     except BaseException as exc:  # reported by the parent, which would otherwise wait forever
@@ -468,6 +472,9 @@ def main(argv: List[str] = None) -> int:
     parser.add_argument("--paths", nargs="+", default=["kernel", "bf16", "release"],
                         choices=["kernel", "final", *SNAPSHOT_PATHS, "release", "release_final", "reference", "compiled",
                                  *ONNX_PATHS])
+    parser.add_argument("--malloc", choices=["keep", "default"], default="keep",
+                        help="keep: raft_msf.ops.keep_freed_memory() in every case's process, as the raft-msf "
+                             "commands run (default); default: glibc's own thresholds")
     parser.add_argument("--no-floor", action="store_true",
                         help="skip the compute floors (counted FLOPs and this host's rates, compute_floor.py)")
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "model_runtime.json")
@@ -497,7 +504,7 @@ def main(argv: List[str] = None) -> int:
         for size in sizes:
             for path in args.paths:
                 case = {"size": size, "path": path, "iters": args.iters, "runs": args.runs, "threads": args.threads,
-                        "config": args.config, "cpu_time": args.cpu_time}
+                        "config": args.config, "cpu_time": args.cpu_time, "malloc": args.malloc}
                 r = {**_run_case(case), "round": rnd}
                 results.append(r)
                 sp = r["split_profiled"]
@@ -535,7 +542,8 @@ def main(argv: List[str] = None) -> int:
                                                if tuple(r["size"]) == tuple(size) and r["path"] == path)
                        for path in args.paths}
             floors.append(_floor_report(size, list(args.paths), medians, args))
-    report = {"benchmark": "model_runtime", "config": args.config, "quick": args.quick, "metadata": _metadata(),
+    report = {"benchmark": "model_runtime", "config": args.config, "quick": args.quick, "malloc": args.malloc,
+              "metadata": _metadata(),
               "results": results, "ratios": ratios, "floors": floors}
     _write_report(args.out, report)
     return 0
@@ -545,7 +553,8 @@ def _main_interleaved(args, sizes) -> int:
     results, ratios = [], []
     for size in sizes:
         case = {"size": size, "paths": list(args.paths), "iters": args.iters, "threads": args.threads,
-                "config": args.config, "cpu_time": args.cpu_time, "interleave": args.interleave}
+                "config": args.config, "cpu_time": args.cpu_time, "interleave": args.interleave,
+                "malloc": args.malloc}
         r = _run_case(case)
         results.append(r)
         for path, speedup in r["speedup_vs_release"].items():
@@ -574,6 +583,7 @@ def _main_interleaved(args, sizes) -> int:
     floors = [] if args.no_floor else [_floor_report(r["size"], list(args.paths), r["median_s"], args)
                                        for r in results]
     report = {"benchmark": "model_runtime", "mode": "interleaved", "config": args.config, "quick": args.quick,
+              "malloc": args.malloc,
               "metadata": _metadata(), "results": results, "ratios": ratios, "floors": floors}
     _write_report(args.out, report)
     return 0

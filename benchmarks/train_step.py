@@ -15,6 +15,9 @@ Method:
     is benchmarks/release.py (RAFT's grid_sample CorrBlock, pure-torch warps, RAFT's GRU,
     float32); before timing, the two paths' losses on the same step are compared.
   * The optimizer state is shared across the two paths (timing only; the values do not matter).
+  * Memory: ``raft_msf.ops.keep_freed_memory()`` first (``--malloc keep``, the default, as
+    ``raft-msf train`` runs), so both paths reuse freed blocks; ``--malloc default`` keeps glibc's
+    thresholds.
   * Threads: 2 by default (the issue's target is stated at 2 threads); ``--threads 0`` keeps
     torch's default. The JSON records torch.get_num_threads(), the load average before and after
     and the wall time, so a run on a busy machine can be recognised.
@@ -79,6 +82,9 @@ def main(argv=None) -> int:
     parser.add_argument("--threads", type=int, default=2, help="torch.set_num_threads (default 2; 0: torch's default)")
     parser.add_argument("--sizes", nargs="+", default=None, help="HxW crops (default 256x832 128x416)")
     parser.add_argument("--cpu-time", action="store_true", help="time with process CPU time (needs --threads 1)")
+    parser.add_argument("--malloc", choices=["keep", "default"], default="keep",
+                        help="keep: raft_msf.ops.keep_freed_memory() first, as `raft-msf train` runs (default); "
+                             "default: glibc's own thresholds")
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "train_step.json")
     args = parser.parse_args(argv)
 
@@ -102,6 +108,8 @@ def main(argv=None) -> int:
 
     if args.threads:
         torch.set_num_threads(args.threads)
+    if args.malloc == "keep":
+        raft_msf.ops.keep_freed_memory()  # both paths of this process alike
     started = time.perf_counter()
     load_before = os.getloadavg()
     model_yaml = args.model or ("model_small.yaml" if args.quick else "model_raft_msf.yaml")
@@ -170,6 +178,7 @@ def main(argv=None) -> int:
         "iters": iters,
         "batch": args.batch,
         "repeats": repeats,
+        "malloc": args.malloc,
         "registered_ops": registered,
         "step": "run_selfsup_passes (4 passes) + SelfSupSceneFlowLoss + backward + clip 1.0 + Adam",
         "cases": cases,

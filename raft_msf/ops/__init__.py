@@ -8,7 +8,7 @@ from ._dispatch import reference_mode, set_reference_mode, use_reference
 from ._isa import cpu_capability, cpu_capability_scope, set_cpu_capability, supported_cpu_capabilities
 from .correlation import AlternateCorrBlock, CorrBlock, corr_lookup, corr_lookup_alt, corr_pyramid
 from .correlation1d import AlternateCorrBlock1D, CorrBlock1D, corr1d_lookup, corr1d_lookup_alt, corr1d_pyramid
-from .memory import cached_bytes, empty_cache
+from .memory import cached_bytes, empty_cache, keep_freed_memory
 from .upsampling import convex_upsample
 from .warping import bilinear_sample, forward_splat, project_scene_flow, warp_by_scene_flow
 
@@ -30,6 +30,7 @@ __all__ = [
     "cpu_capability_scope",
     "empty_cache",
     "forward_splat",
+    "keep_freed_memory",
     "project_scene_flow",
     "reference_mode",
     "set_cpu_capability",
