@@ -56,6 +56,23 @@ def packing_available() -> bool:
     return torch.backends.mkldnn.enabled and _packing_works()
 
 
+def pack_weight(weight: Tensor, padding: List[int]) -> Tensor:
+    """A float32 (C_out, C_in, kh, kw) convolution weight (stride 1, no dilation or groups) reordered
+    for oneDNN once: the ``weight`` of :func:`packed_conv2d`."""
+    with torch.no_grad():
+        return _ops()._reorder_convolution_weight(weight, padding, [1, 1], [1, 1], 1)
+
+
+def packed_conv2d(x: Tensor, weight: Tensor, padding: List[int]) -> Tensor:
+    """``F.conv2d(x, W, padding=padding)`` for a weight ``pack_weight(W, padding)``; no bias, no autograd.
+
+    Shape:
+        - x: (B, C_in, H, W) float32 CPU, best channels-last (other layouts are converted first).
+        - Output: (B, C_out, H, W), channels-last.
+    """
+    return _ops()._convolution_pointwise(x, weight, None, padding, [1, 1], [1, 1], 1, "none", [], "")
+
+
 def _packable(conv: nn.Module) -> bool:
     return (type(conv) is nn.Conv2d and conv.padding_mode == "zeros" and not isinstance(conv.padding, str)
             and conv.weight.dtype == torch.float32 and conv.weight.device.type == "cpu")

@@ -12,6 +12,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from .packed import PackedConv2d, pack_weight, packed_conv2d
 from .upsample import bilinear_mask_logits
 
 __all__ = ["MotionEncoder", "GRUPass", "GRUContext", "SepConvGRU", "UpdateHead", "UpdateBlock"]
@@ -64,7 +65,10 @@ class GRUPass(NamedTuple):
     ``weight_zr`` (2 hidden, hidden + motion, kh, kw): conv_z's and conv_r's weights over [h, motion]
     stacked (z first); ``weight_q`` (hidden, hidden + motion, kh, kw) likewise for conv_q over
     [r * h, motion]; ``context_zr`` (B, 2 hidden, h, w) and ``context_q`` (B, hidden, h, w): the
-    context's share of those convolutions plus their biases.
+    context's share of those convolutions plus their biases. In a GRU whose convolutions are
+    :class:`~raft_msf.model.packed.PackedConv2d` (an :func:`~raft_msf.model.optimize` snapshot) the
+    two weights are packed for oneDNN (:func:`~raft_msf.model.packed.pack_weight`) and the maps
+    are channels-last.
     """
 
     weight_zr: Tensor
@@ -137,8 +141,15 @@ class SepConvGRU(nn.Module):
         w_zr, c_zr = self._split(torch.cat([convz.weight, convr.weight]))
         w_q, c_q = self._split(convq.weight)
         padding = convz.padding
-        return GRUPass(w_zr, self._context_term(context, c_zr, torch.cat([convz.bias, convr.bias]), padding),
-                       w_q, self._context_term(context, c_q, convq.bias, padding))
+        packed = isinstance(convz, PackedConv2d)
+        if packed:  # the snapshot's layout: channels-last maps, weights packed once per image
+            context = context.contiguous(memory_format=torch.channels_last)
+        passes = GRUPass(w_zr, self._context_term(context, c_zr, torch.cat([convz.bias, convr.bias]), padding),
+                         w_q, self._context_term(context, c_q, convq.bias, padding))
+        if packed:
+            padding = list(padding)
+            passes = passes._replace(weight_zr=pack_weight(w_zr, padding), weight_q=pack_weight(w_q, padding))
+        return passes
 
     def prepare(self, context: Tensor) -> GRUContext:
         """(B, context_dim, h, w) context features -> the constants of :meth:`step` for this image."""
@@ -147,24 +158,33 @@ class SepConvGRU(nn.Module):
         return GRUContext(self._prepare_pass(context, self.convz1, self.convr1, self.convq1),
                           self._prepare_pass(context, self.convz2, self.convr2, self.convq2))
 
+    @staticmethod
+    def _conv(x: Tensor, weight: Tensor, padding: Tuple[int, int]) -> Tensor:
+        if weight.is_mkldnn:
+            return packed_conv2d(x, weight, list(padding))
+        return F.conv2d(x, weight, padding=padding)
+
     def _pass(self, h: Tensor, motion: Tensor, p: GRUPass) -> Tensor:
         padding = (p.weight_q.shape[-2] // 2, p.weight_q.shape[-1] // 2)
         x = torch.cat([h, motion], dim=1)
         # in place on the convolutions' fresh outputs (no new map per step; the same values)
-        zr = F.conv2d(x, p.weight_zr, padding=padding).add_(p.context_zr).sigmoid_()
+        zr = self._conv(x, p.weight_zr, padding).add_(p.context_zr).sigmoid_()
         z, r = zr.split(self.hidden_dim, dim=1)
         # autograd: the zr convolution keeps x for its backward; training mode: the no-grad passes
         # of training (the right view's) keep training's float bits; torch.compile: inductor, which
         # fuses these ops itself, computed a wrong estimate with the in-place write into x (torch 2.13)
         if torch.is_grad_enabled() or self.training or torch.compiler.is_compiling():
-            q = torch.tanh(F.conv2d(torch.cat([r * h, motion], dim=1), p.weight_q, padding=padding).add_(p.context_q))
+            q = torch.tanh(self._conv(torch.cat([r * h, motion], dim=1), p.weight_q, padding).add_(p.context_q))
         else:  # x is free again: its hidden part becomes r * h in place
             x[:, :self.hidden_dim].mul_(r)
-            q = _tanh_(F.conv2d(x, p.weight_q, padding=padding).add_(p.context_q))
+            q = _tanh_(self._conv(x, p.weight_q, padding).add_(p.context_q))
         return torch.lerp(h, q, z)
 
     def step(self, h: Tensor, motion: Tensor, context: GRUContext) -> Tensor:
         """One update of the hidden state h (B, hidden, h, w) from the motion features (the non-context part of x)."""
+        if context.horizontal.weight_zr.is_mkldnn:  # packed: [h, motion] channels-last for oneDNN
+            h = h.contiguous(memory_format=torch.channels_last)
+            motion = motion.contiguous(memory_format=torch.channels_last)
         return self._pass(self._pass(h, motion, context.horizontal), motion, context.vertical)
 
     def forward(self, h: Tensor, x: Tensor) -> Tensor:

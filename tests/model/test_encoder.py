@@ -40,6 +40,21 @@ def test_residual_block_downsample_only_when_needed():
     assert isinstance(ResidualBlock(8, 16, "batch", 2).downsample, nn.Sequential)
 
 
+@pytest.mark.parametrize("in_planes,stride", [(8, 1), (6, 2)])
+def test_residual_block_without_grad_adds_in_place_to_the_same_bits(in_planes, stride):
+    torch.manual_seed(0)
+    block = ResidualBlock(in_planes, 8, "instance", stride)
+    x = torch.randn(2, in_planes, 12, 20)
+    with_grad = block(x.clone().requires_grad_())
+    with torch.no_grad():
+        kept = x.clone()
+        without = block(kept)
+    assert torch.equal(with_grad.detach(), without)
+    assert torch.equal(kept, x), "the block's input must not be changed in place"
+    with torch.inference_mode():
+        assert torch.equal(block(x), without)
+
+
 def test_bad_arguments():
     with pytest.raises(ValueError, match="norm must be one of"):
         BasicEncoder(16, "layer")

@@ -147,3 +147,21 @@ def test_pack_convolutions_without_onednn_copies_as_is(monkeypatch):
     assert not packing_available()
     packed = pack_convolutions(net)
     assert type(packed[0]) is nn.Conv2d and packed[0] is not net[0]
+
+
+@pytest.mark.parametrize("context_dim", [0, 5])
+def test_a_packed_gru_packs_its_stacked_weights_and_runs_channels_last(context_dim):
+    from raft_msf.model.update import SepConvGRU
+
+    torch.manual_seed(0)
+    gru = SepConvGRU(hidden_dim=8, input_dim=context_dim + 6, context_dim=context_dim).eval()
+    fast = pack_convolutions(gru)
+    h, motion = torch.randn(2, 8, 7, 9), torch.randn(2, 6, 7, 9)
+    context = torch.randn(2, context_dim, 7, 9)
+    with torch.no_grad():
+        prepared = fast.prepare(context)
+        assert all(getattr(p, w).is_mkldnn for p in prepared for w in ("weight_zr", "weight_q"))
+        assert not gru.prepare(context).horizontal.weight_zr.is_mkldnn
+        want, got = gru.step(h, motion, gru.prepare(context)), fast.step(h, motion, prepared)
+    assert got.is_contiguous(memory_format=torch.channels_last)
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)

@@ -349,3 +349,33 @@ mutants:
     replacement: "bias = 0 * scale if conv.bias is None else conv.bias * scale"
     tests: [tests/model/test_encoder.py, tests/model/test_frozen.py]
     note: the folded convolution drops the batch norm's running mean
+  - id: residual_block_adds_into_its_input
+    file: raft_msf/model/encoder.py
+    original: "return self.relu(y.add_(skip))"
+    replacement: "return self.relu(skip.add_(y))"
+    tests: [tests/model/test_encoder.py]
+    note: the no-grad residual add writes into the block's input (the caller's tensor) instead of its own map
+  - id: packed_gru_packs_the_wrong_weight
+    file: raft_msf/model/update.py
+    original: "weight_q=pack_weight(w_q, padding)"
+    replacement: "weight_q=pack_weight(w_zr[:w_q.shape[0]], padding)"
+    tests: [tests/model/test_packed.py]
+    note: the snapshot's GRU packs conv_z's share of the stacked weight as conv_q's
+  - id: packed_gru_keeps_the_hidden_state_contiguous
+    file: raft_msf/model/update.py
+    original: "            h = h.contiguous(memory_format=torch.channels_last)\n"
+    replacement: ""
+    tests: [tests/model/test_packed.py]
+    note: the snapshot's GRU runs on a contiguous hidden state (every packed convolution converts its input again)
+  - id: keep_freed_memory_leaves_the_trim_threshold
+    file: raft_msf/ops/memory.py
+    original: "return libc.mallopt(_M_TRIM_THRESHOLD, KEEP_TRIM_THRESHOLD) == 1 and ok"
+    replacement: "return ok"
+    tests: [tests/ops/test_keep_freed_memory.py]
+    note: only the mmap threshold is raised, so glibc still returns the top of the heap (and faults it again)
+  - id: cli_does_not_keep_freed_memory
+    file: raft_msf/cli.py
+    original: "    memory.keep_freed_memory()\n"
+    replacement: ""
+    tests: [tests/ops/test_keep_freed_memory.py]
+    note: the raft-msf commands run with glibc's default thresholds

@@ -1,4 +1,4 @@
-"""keep_freed_memory: glibc's malloc keeps freed blocks, so repeated same-sized tensors stop page faulting.
+"""keep_freed_memory: glibc's malloc keeps freed blocks, so repeated calls of a network stop page faulting.
 
 Each case runs in a fresh interpreter: the setting is process-wide and cannot be undone."""
 
@@ -8,20 +8,25 @@ import sys
 
 import pytest
 
-# Rounds of a 64 MiB tensor written once and freed: above glibc's largest dynamic mmap threshold
-# (32 MiB), so with the defaults each round maps fresh pages (16,384 faults a round). Kept, the
-# heap takes a few rounds to hold a free block that fits the aligned request (measured: 5-7), so
-# only the last 8 of 24 rounds are counted.
+# Three calls of a small feature encoder over a 256x832 image (its 1/2-resolution maps are 3.4 MB
+# each), after three warm-up calls. Measured page faults of those three calls: glibc's defaults
+# 6.5 thousand, only the mmap threshold raised 27 thousand (the heap's top is then returned at
+# every free), both thresholds raised none.
 _SCRIPT = """
 import resource, sys, torch
+from raft_msf.model import BasicEncoder
 from raft_msf.ops import keep_freed_memory
 if sys.argv[1] == "keep":
     assert keep_freed_memory() is True
-for _ in range(16):
-    torch.empty(16 << 20).fill_(1.0)
-before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-for _ in range(8):
-    torch.empty(16 << 20).fill_(1.0)
+torch.set_num_threads(1)
+encoder = BasicEncoder(64, "instance", dims=(16, 24, 32)).eval()
+image = torch.rand(1, 3, 256, 832)
+with torch.no_grad():
+    for _ in range(3):
+        encoder(image)
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    for _ in range(3):
+        encoder(image)
 print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
 """
 
@@ -34,7 +39,7 @@ def _faults(mode: str) -> int:
 @pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="glibc's malloc only")
 def test_repeated_big_tensors_stop_page_faulting():
     default, kept = _faults("default"), _faults("keep")
-    assert default > 8 * 16384 * 0.9, f"the defaults faulted only {default} pages: the test's premise fails"
+    assert default > 1000, f"the defaults faulted only {default} pages: the test's premise fails"
     assert kept < 0.05 * default, f"{kept} page faults with keep_freed_memory against {default} without"
 
 
