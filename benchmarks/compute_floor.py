@@ -9,13 +9,15 @@ the same run. Two floors, both float32 and with torch's threads:
   the host, so a path's ``share_of_peak_floor`` (floor / its time) is at most about 1.
 - ``layers``: each of the call's convolutions (recorded at the aten level) timed alone at its own
   shape (channels-last input and weight, no autograd), times the number of calls, plus the matrix
-  products at the sgemm rate:
+  products (the correlation volume) at the peak rate (raft_msf's own GEMM runs them near it; the
+  BLAS sgemm probe ran at less than half of it on the AMD EPYC, MKL's AVX2 code):
   what the layers cost with nothing else in the call (no glue, no correlation lookups, no
   upsampling). Small 1/8-resolution convolutions run far below the peak rate; this floor says how
   much of a path's time is the convolutions themselves.
 
 Elementwise work (activations, the lookups, the warps, the upsampling) is not counted: it is
-bandwidth-bound, and benchmarks/bandwidth.py floors the lookups.
+bandwidth-bound, and benchmarks/bandwidth.py floors the lookups. :func:`time_split` says where a
+path's time above the floors goes: one profiled call, its operators' own time by kind.
 """
 
 from __future__ import annotations
@@ -133,7 +135,7 @@ def model_floor(call: Callable[[], object], reps: int = REPS) -> Dict[str, objec
     layer_s = sum(n * conv.best_time(reps) for conv, n in counts.items())
     rates = peak_rates(reps)
     matmul_flops = flops["total"] - flops["by_op"].get("convolution", 0.0)
-    layers_floor = layer_s + matmul_flops / rates["sgemm_flop_per_s"]
+    layers_floor = layer_s + matmul_flops / rates["peak_flop_per_s"]
     return {
         "flops": flops, "rates": rates,
         "conv_calls": len(recorder.calls), "distinct_conv_shapes": len(counts),
@@ -148,3 +150,39 @@ def shares(floor: Dict[str, object], seconds: float) -> Dict[str, float]:
     """A path's time against the floors: floor / time (1 = at the floor)."""
     return {"share_of_peak_floor": round(floor["peak_floor_s"] / seconds, 3),
             "share_of_layers_floor": round(floor["layers_floor_s"] / seconds, 3)}
+
+
+#: Operator kinds of :func:`time_split`, by profiler event name (the self time of each event).
+SPLIT_KINDS = {
+    "convolutions": ("aten::mkldnn_convolution", "mkldnn::_convolution_pointwise", "aten::convolution",
+                     "aten::_convolution", "aten::conv2d", "aten::thnn_conv2d", "aten::_slow_conv2d_forward"),
+    "correlation": ("raft_msf::corr_pyramid", "raft_msf::corr_lookup", "raft_msf::corr_lookup_alt"),
+    "norms": ("aten::native_batch_norm", "aten::instance_norm", "aten::batch_norm"),
+    "copies and concatenation": ("aten::copy_", "aten::cat", "aten::contiguous", "aten::clone"),
+}
+
+
+def time_split(call: Callable[[], object], conv_flops: float, warmup: int = 2) -> Dict[str, float]:
+    """Where the time of ``call()`` goes: one call under ``torch.profiler`` after ``warmup`` calls.
+
+    The self time of every operator on the calling thread (its worker threads' time is inside it),
+    summed by :data:`SPLIT_KINDS`, the other operators together, and the rest of the call's wall
+    time (Python, dispatch, the profiler's own cost) as ``outside_operators_s``. ``conv_flop_per_s``
+    is ``conv_flops`` (the call's counted convolution FLOPs) over the convolutions' time.
+    """
+    with torch.no_grad():
+        for _ in range(warmup):
+            call()
+        with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) as prof:
+            t0 = time.perf_counter()
+            call()
+            wall = time.perf_counter() - t0
+    self_s: Dict[str, float] = collections.defaultdict(float)
+    for event in prof.key_averages():
+        self_s[event.key] += event.self_cpu_time_total / 1e6
+    split = {f"{kind}_s": sum(self_s.pop(name, 0.0) for name in names) for kind, names in SPLIT_KINDS.items()}
+    split["other_operators_s"] = sum(t for name, t in self_s.items() if "::" in name)
+    split["outside_operators_s"] = wall - sum(split.values())
+    split["wall_s"] = wall
+    split["conv_flop_per_s"] = conv_flops / split["convolutions_s"] if split["convolutions_s"] > 0 else 0.0
+    return {k: round(v, 6) if k.endswith("_s") else v for k, v in split.items()}

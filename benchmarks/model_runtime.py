@@ -37,7 +37,8 @@ Method:
     (``--interleave`` only) run the model exported by :func:`raft_msf.export.export_onnx` (once
     per size, in the same process: ``onnx.export_s``) in ONNX Runtime / OpenVINO (CPU, float32,
     as many threads as torch): the final iteration only, so their like-for-like baseline is
-    "final" (``vs_final``: a ratio per round, final's time over theirs).
+    "final" (``vs_final``: a ratio per round, final's time over theirs); with ``snapshot_final`` among
+    the paths, ``snapshot_final_vs_onnx`` holds what ``predict`` runs against each runtime likewise.
     ``registered_ops`` lists the torch.ops.raft_msf operators found.
   * Floors (issue 29; ``--no-floor`` skips them): after the timings, one more process per size counts
     the FLOPs of each computation the paths run (raft_msf's pure-torch formulation, every iteration
@@ -294,6 +295,11 @@ def _interleaved_case(args: Dict, queue) -> None:
         for path in onnx_paths:
             per_round = [round(f / t, 3) for f, t in zip(times[ONNX_BASELINE], times[path])]
             vs_final[path] = {"ratio_per_round": per_round, "speedup": round(statistics.median(per_round), 3)}
+    vs_onnx = {}  # what predict() runs (the snapshot) against each runtime: issue 29's figure
+    if "snapshot_final" in times:
+        for path in onnx_paths:
+            per_round = [round(o / t, 3) for o, t in zip(times[path], times["snapshot_final"])]
+            vs_onnx[path] = {"ratio_per_round": per_round, "speedup": round(statistics.median(per_round), 3)}
     queue.put({
         "size": [h, w], "iters": args["iters"], "interleaved_rounds": args["interleave"],
         "times_s": {p: [round(t, 4) for t in v] for p, v in times.items()},
@@ -303,7 +309,7 @@ def _interleaved_case(args: Dict, queue) -> None:
         "threads": torch.get_num_threads(), "clock": "process_cpu" if args["cpu_time"] else "wall",
         "check_vs_release": checks, "compile_and_first_call_s": compile_s,
         "final_vs_release_final": like_for_like, "onnx": onnx_info, "vs_final": vs_final,
-        "snapshot_vs_plain": vs_plain or None,
+        "snapshot_vs_plain": vs_plain or None, "snapshot_final_vs_onnx": vs_onnx or None,
     })
 
 
@@ -372,7 +378,14 @@ def _floor_case(args: Dict, queue) -> None:
                 return model(img1, img2, K, iters=args["iters"], final_only=final_only)
 
         floors[kind] = compute_floor.model_floor(call)
-    queue.put({"size": [h, w], "threads": torch.get_num_threads(), "floors": floors})
+    split = None
+    if "snapshot_final" in args["paths"]:  # where predict()'s time goes (the floor's "why")
+        from raft_msf.model import optimize
+
+        snapshot = optimize(model)
+        split = compute_floor.time_split(lambda: snapshot(img1, img2, K, iters=args["iters"], final_only=True),
+                                         floors["raft_msf_final"]["flops"]["by_op"].get("convolution", 0.0))
+    queue.put({"size": [h, w], "threads": torch.get_num_threads(), "floors": floors, "split": split})
 
 
 def _floor_report(size, paths: List[str], median_s: Dict[str, float], args) -> Dict:
@@ -390,6 +403,16 @@ def _floor_report(size, paths: List[str], median_s: Dict[str, float], args) -> D
               f"-> peak floor {f['peak_floor_s']:.3f} s; its {f['conv_calls']} convolutions alone "
               f"({f['distinct_conv_shapes']} shapes) + matmuls -> layers floor {f['layers_floor_s']:.3f} s "
               f"({f['layers_flop_per_s'] / 1e9:.0f} GFLOP/s)", flush=True)
+    split = floor.get("split")
+    if split:
+        conv_rate = split["conv_flop_per_s"] / floor["floors"]["raft_msf_final"]["rates"]["conv3x3_flop_per_s"]
+        rest = split["wall_s"] - split["convolutions_s"]
+        print(f"{tag} snapshot_final, one profiled call of {split['wall_s']:.3f} s: convolutions "
+              f"{split['convolutions_s']:.3f} s at {split['conv_flop_per_s'] / 1e9:.0f} GFLOP/s ({conv_rate:.0%} of the "
+              f"probe); the other {rest:.3f} s ({rest / split['wall_s']:.0%}): correlation {split['correlation_s']:.3f}, "
+              f"norms {split['norms_s']:.3f}, copies and concatenation {split['copies and concatenation_s']:.3f}, "
+              f"other operators {split['other_operators_s']:.3f}, outside the operators (Python, dispatch, "
+              f"profiler) {split['outside_operators_s']:.3f} s", flush=True)
     floor["share"] = {}
     for path in paths:
         if path in median_s:
@@ -580,6 +603,12 @@ def _main_interleaved(args, sizes) -> int:
                   f"median {entry['speedup']:.2f}x over {args.interleave} interleaved rounds {entry['ratio_per_round']}  "
                   f"(median {r['median_s'][path]:.3f} s vs {r['median_s'][ONNX_BASELINE]:.3f} s; "
                   f"export {r['onnx']['export_s']} s, {r['onnx']['versions'][path]})", flush=True)
+        for path, entry in (r["snapshot_final_vs_onnx"] or {}).items():
+            ratios.append({"size": list(size), "path": "snapshot_final", "baseline": path,
+                           "speedup": entry["speedup"], "per_round": entry["ratio_per_round"]})
+            print(f"{size[0]}x{size[1]} snapshot_final (what predict runs) vs {path}: median {entry['speedup']:.2f}x "
+                  f"over {args.interleave} interleaved rounds {entry['ratio_per_round']}  (median "
+                  f"{r['median_s']['snapshot_final']:.3f} s vs {r['median_s'][path]:.3f} s)", flush=True)
     floors = [] if args.no_floor else [_floor_report(r["size"], list(args.paths), r["median_s"], args)
                                        for r in results]
     report = {"benchmark": "model_runtime", "mode": "interleaved", "config": args.config, "quick": args.quick,

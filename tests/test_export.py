@@ -355,8 +355,8 @@ def _model_runtime(*args, timeout=900):
 def test_model_runtime_benchmark_times_the_onnx_graph_beside_eager(tmp_path):
     """--paths ... onnxruntime openvino: the exported graph runs in each runtime, checked against the
     release formulation like every path, and gets a ratio per round to the eager "final" call."""
-    res = _model_runtime("--quick", "--threads", 1, "--interleave", 2, "--paths", "final", "release", "onnxruntime",
-                         "openvino", "--no-floor", "--out", tmp_path / "o.json")
+    res = _model_runtime("--quick", "--threads", 1, "--interleave", 2, "--paths", "final", "snapshot_final", "release",
+                         "onnxruntime", "openvino", "--no-floor", "--out", tmp_path / "o.json")
     assert res.returncode == 0, res.stdout + res.stderr
     assert "onnxruntime vs eager final (both the final iteration only)" in res.stdout
     report = json.loads((tmp_path / "o.json").read_text())
@@ -370,6 +370,11 @@ def test_model_runtime_benchmark_times_the_onnx_graph_beside_eager(tmp_path):
         assert result["vs_final"][path]["ratio_per_round"] == pytest.approx(per_round, abs=2e-3)
         (entry,) = [r for r in report["ratios"] if r["path"] == path and r.get("baseline") == "final"]
         assert entry["speedup"] == result["vs_final"][path]["speedup"]
+        # what predict() runs against the runtime: the issue-29 ratio, per round
+        per_round = [round(o / t, 3) for o, t in zip(result["times_s"][path], result["times_s"]["snapshot_final"])]
+        assert result["snapshot_final_vs_onnx"][path]["ratio_per_round"] == pytest.approx(per_round, abs=2e-3)
+        assert f"snapshot_final (what predict runs) vs {path}: median" in res.stdout
+    assert report["malloc"] == "keep"
 
 
 def test_model_runtime_onnx_paths_need_interleave(capsys, monkeypatch):

@@ -191,14 +191,35 @@ def test_model_floor_records_every_convolution_the_counter_counts():
 
     def call():
         y = torch.nn.functional.conv2d(model(x), shared.weight[:, :2].contiguous(), None, 1, 1, 1, 2)
-        return y.flatten(2) @ y.flatten(2).transpose(1, 2)  # a matmul: counted, at the sgemm rate
+        return y.flatten(2) @ y.flatten(2).transpose(1, 2)  # a matmul: counted, at the peak rate
 
     f = compute_floor.model_floor(call, reps=1)
     assert f["conv_calls"] == 4 and f["distinct_conv_shapes"] == 3
     assert f["recorded_conv_flops"] == f["flops"]["by_op"]["convolution"]
     assert f["flops"]["by_op"]["bmm"] == 2 * 4 * 4 * 96
     assert f["peak_floor_s"] == pytest.approx(f["flops"]["total"] / f["rates"]["peak_flop_per_s"])
-    assert f["layers_floor_s"] > f["flops"]["by_op"]["bmm"] / f["rates"]["sgemm_flop_per_s"]
+    assert f["layers_floor_s"] > f["flops"]["by_op"]["bmm"] / f["rates"]["peak_flop_per_s"]
     rates = f["rates"]
     assert rates["peak_flop_per_s"] == max(rates["sgemm_flop_per_s"], rates["conv3x3_flop_per_s"]) > 0
     assert compute_floor.shares(f, 2 * f["peak_floor_s"])["share_of_peak_floor"] == 0.5
+
+
+def test_time_split_sums_the_call_by_operator_kind():
+    """One profiled call: the kinds and the rest add up to its wall time; a convolution, a concatenation
+    and a relu land in their kinds, and the convolution rate is its counted FLOPs over its time."""
+    torch.manual_seed(0)
+    conv = torch.nn.Conv2d(8, 16, 3, padding=1)
+    x = torch.randn(1, 8, 64, 96)
+
+    def call():
+        y = torch.relu(conv(x))
+        return torch.cat([y, y], dim=1)
+
+    with torch.no_grad(), FlopCounterMode(display=False) as counter:
+        call()
+    split = compute_floor.time_split(call, counter.get_total_flops())
+    kinds = [f"{kind}_s" for kind in compute_floor.SPLIT_KINDS] + ["other_operators_s", "outside_operators_s"]
+    assert sum(split[k] for k in kinds) == pytest.approx(split["wall_s"], abs=5e-4)
+    assert split["convolutions_s"] > 0 and split["copies and concatenation_s"] > 0 and split["other_operators_s"] > 0
+    assert split["correlation_s"] == 0 and split["norms_s"] == 0
+    assert split["conv_flop_per_s"] == pytest.approx(counter.get_total_flops() / split["convolutions_s"], rel=1e-2)
