@@ -2,6 +2,7 @@
 
 Each case runs in a fresh interpreter: the setting is process-wide and cannot be undone."""
 
+import os
 import platform
 import subprocess
 import sys
@@ -37,6 +38,7 @@ def _faults(mode: str) -> int:
 
 
 @pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="glibc's malloc only")
+@pytest.mark.skipif("asan" in os.environ.get("LD_PRELOAD", ""), reason="AddressSanitizer replaces malloc")
 def test_repeated_big_tensors_stop_page_faulting():
     default, kept = _faults("default"), _faults("keep")
     assert default > 1000, f"the defaults faulted only {default} pages: the test's premise fails"
