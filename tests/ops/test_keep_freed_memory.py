@@ -55,3 +55,14 @@ def test_every_cli_command_keeps_freed_memory_first(monkeypatch, tmp_path, capsy
     assert cli.main(["infer", str(missing), str(missing), "--weights", str(tmp_path / "w.safetensors")]) == 2
     assert calls == ["keep"]
     assert "w.safetensors" in capsys.readouterr().err
+
+
+def test_other_c_libraries_are_left_alone(monkeypatch):
+    from raft_msf.ops import memory
+
+    def no_library(*args, **kwargs):
+        raise AssertionError("keep_freed_memory must not load a C library outside glibc")
+
+    monkeypatch.setattr(memory.platform, "libc_ver", lambda: ("", ""))
+    monkeypatch.setattr(memory.ctypes, "CDLL", no_library)
+    assert memory.keep_freed_memory() is False
