@@ -1,6 +1,9 @@
 """Inference time and peak memory of RAFTMSF per image pair: C++ kernel path vs pure-torch reference path.
 
 Method:
+  * Memory: every case's process first calls ``raft_msf.ops.keep_freed_memory()`` (``--malloc keep``,
+    the default, as the ``raft-msf`` commands run), so glibc keeps freed blocks for the next call;
+    ``--malloc default`` keeps glibc's own thresholds. The JSON records which (``malloc``).
   * Each (size, path) case runs in its own spawned process, so the peak resident set size
     (getrusage ru_maxrss) measured there belongs to that case alone; ``peak_rss_increase_mib``
     is the peak minus the RSS just before the first forward (model and inputs already built),
