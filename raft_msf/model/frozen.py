@@ -48,7 +48,8 @@ Precision = str
 
 
 def _run_channels_last(encoder, x: Tensor) -> Tensor:
-    """encoder(x) image by image, each channels-last (and so every layer); the result contiguous again.
+    """encoder(x) image by image, each channels-last (and so every layer), the result channels-last
+    too: the correlation GEMM reads that layout, the disparity-init head and the GRU want it.
 
     Image by image because the full-resolution layers of a batch outgrow the cache: the
     64-channel 1/2-resolution maps of two 256x832 images take 27 MiB each, one image's half
@@ -56,7 +57,7 @@ def _run_channels_last(encoder, x: Tensor) -> Tensor:
     benchmarks/model_ops.py, benchmarks/README.md). The result is the same: in a snapshot every
     norm of the encoders is per image (instance norm, or batch norm folded from its running statistics).
     """
-    parts = [encoder(image.contiguous(memory_format=torch.channels_last)).contiguous() for image in x.split(1)]
+    parts = [encoder(image.contiguous(memory_format=torch.channels_last)) for image in x.split(1)]
     return parts[0] if len(parts) == 1 else torch.cat(parts, dim=0)
 
 

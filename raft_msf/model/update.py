@@ -56,7 +56,13 @@ class MotionEncoder(nn.Module):
 
     def forward(self, corr: Tensor, flow: Tensor, disp: Tensor, sf: Tensor) -> Tensor:
         features = torch.cat([self.corr(corr), self.flow(flow), self.disp(disp), self.sf(sf)], dim=1)
-        return torch.cat([self.relu(self.conv(features)), flow, disp, sf], dim=1)
+        motion = self.relu(self.conv(features))
+        if motion.is_contiguous(memory_format=torch.channels_last) and not motion.is_contiguous():
+            # packed convolutions (a snapshot): one channels-last map (the concatenation along the
+            # channels of the (B, H, W, C) views), so the GRU does not convert the result again
+            parts = [t.permute(0, 2, 3, 1) for t in (motion, flow, disp, sf)]
+            return torch.cat(parts, dim=3).permute(0, 3, 1, 2)
+        return torch.cat([motion, flow, disp, sf], dim=1)
 
 
 class GRUPass(NamedTuple):

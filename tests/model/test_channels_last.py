@@ -19,7 +19,7 @@ def test_encoders_image_by_image_give_the_batched_result():
     with torch.no_grad():
         for encoder in (model.fnet, model.cnet):  # instance norm; batch norm with running statistics
             got = frozen_module._run_channels_last(encoder, pair)
-            assert got.is_contiguous() and got.shape[0] == 4
+            assert got.is_contiguous(memory_format=torch.channels_last) and got.shape[0] == 4
             torch.testing.assert_close(got, encoder(pair), rtol=1e-5, atol=1e-5)
 
 

@@ -165,3 +165,18 @@ def test_a_packed_gru_packs_its_stacked_weights_and_runs_channels_last(context_d
         want, got = gru.step(h, motion, gru.prepare(context)), fast.step(h, motion, prepared)
     assert got.is_contiguous(memory_format=torch.channels_last)
     torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+
+
+def test_a_packed_motion_encoder_returns_one_channels_last_map():
+    from raft_msf.model.update import MotionEncoder
+
+    torch.manual_seed(0)
+    encoder = MotionEncoder(18, (16, 12), (8, 4), 16).eval()
+    fast = pack_convolutions(encoder)
+    corr, flow, disp, sf = torch.randn(2, 18, 7, 9), torch.randn(2, 2, 7, 9), torch.randn(2, 1, 7, 9), torch.randn(2, 3, 7, 9)
+    with torch.no_grad():
+        want, got = encoder(corr, flow, disp, sf), fast(corr, flow, disp, sf)
+    assert not want.is_contiguous(memory_format=torch.channels_last) and want.is_contiguous()
+    assert got.is_contiguous(memory_format=torch.channels_last)
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+    assert torch.equal(got[:, -6:], torch.cat([flow, disp, sf], dim=1))

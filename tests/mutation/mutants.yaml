@@ -379,3 +379,15 @@ mutants:
     replacement: ""
     tests: [tests/ops/test_keep_freed_memory.py]
     note: the raft-msf commands run with glibc's default thresholds
+  - id: packed_motion_encoder_output_contiguous
+    file: raft_msf/model/update.py
+    original: "            return torch.cat(parts, dim=3).permute(0, 3, 1, 2)\n"
+    replacement: "            return torch.cat(parts, dim=3).permute(0, 3, 1, 2).contiguous()\n"
+    tests: [tests/model/test_packed.py]
+    note: the snapshot's motion features come back contiguous (the GRU converts them again every iteration)
+  - id: snapshot_encoders_return_contiguous_maps
+    file: raft_msf/model/frozen.py
+    original: "    parts = [encoder(image.contiguous(memory_format=torch.channels_last)) for image in x.split(1)]"
+    replacement: "    parts = [encoder(image.contiguous(memory_format=torch.channels_last)).contiguous() for image in x.split(1)]"
+    tests: [tests/model/test_channels_last.py]
+    note: the snapshot's encoders hand back contiguous maps (a copy each, and the GRU converts the context back)

@@ -93,18 +93,37 @@ CorrGemm active_corr_gemm() {
 // Rows of level0 per block that is computed and then pooled while in cache.
 constexpr int64_t kPoolBlockRows = 64;
 
-// Level 0 of one image, f1 (C, HW1) and f2 (C, HW2) contiguous, into levels[0] rows
-// [row0, row0 + HW1), and those rows pooled into the coarser levels.
-void level0_f32(const at::Tensor& f1, const at::Tensor& f2, float scale, const std::vector<float*>& levels,
-                const std::vector<int64_t>& hs, const std::vector<int64_t>& ws, int64_t row0) {
+// A float32 (B, C, H, W) map as the GEMM reads it: itself when contiguous or channels-last, else a
+// contiguous copy; its element strides over the channels and the pixels.
+struct GemmOperand {
+  at::Tensor map;
+  int64_t depth_stride, col_stride;
+};
+
+GemmOperand gemm_operand(const at::Tensor& fmap) {
+  if (fmap.is_contiguous()) return {fmap, fmap.size(2) * fmap.size(3), 1};
+  if (fmap.is_contiguous(at::MemoryFormat::ChannelsLast)) return {fmap, 1, fmap.size(1)};
+  return gemm_operand(fmap.contiguous());
+}
+
+// Level 0 of image b of f1 and f2 into levels[0] rows [row0, row0 + H1 W1), and those rows pooled
+// into the coarser levels.
+void level0_f32(const GemmOperand& f1, const GemmOperand& f2, int64_t b, float scale,
+                const std::vector<float*>& levels, const std::vector<int64_t>& hs, const std::vector<int64_t>& ws,
+                int64_t row0) {
   const CorrGemm gemm = active_corr_gemm();
   const isa::CorrGemmTile tile = gemm.tile();
   isa::CorrGemmProblem p{};
-  p.a = f1.const_data_ptr<float>();
-  p.b = f2.const_data_ptr<float>();
-  p.depth = f1.size(0);
-  p.m = f1.size(1);
-  p.n = f2.size(1);
+  const int64_t C = f1.map.size(1);
+  p.depth = C;
+  p.m = f1.map.size(2) * f1.map.size(3);
+  p.n = f2.map.size(2) * f2.map.size(3);
+  p.a = f1.map.const_data_ptr<float>() + b * C * p.m;
+  p.b = f2.map.const_data_ptr<float>() + b * C * p.n;
+  p.a_depth_stride = f1.depth_stride;
+  p.a_col_stride = f1.col_stride;
+  p.b_depth_stride = f2.depth_stride;
+  p.b_col_stride = f2.col_stride;
   p.scale = scale;
   p.c = levels[0] + row0 * p.n;
   const int64_t a_panels = (p.m + tile.mr - 1) / tile.mr, b_panels = (p.n + tile.nr - 1) / tile.nr;
@@ -142,15 +161,15 @@ std::vector<at::Tensor> corr_pyramid_cpu(const at::Tensor& fmap1, const at::Tens
   // never a sum), then the rows pooled in parallel. Either way the bits do not depend on the
   // thread count (tests/ops/test_regressions.py).
   const int64_t HW1 = H1 * W1, HW2 = H2 * W2;
-  const at::Tensor f1 = fmap1.contiguous().view({B, C, HW1});
-  const at::Tensor f2 = fmap2.contiguous().view({B, C, HW2});
   if (fmap1.scalar_type() == at::kFloat) {
     std::vector<float*> ptrs;
     for (auto& t : out) ptrs.push_back(t.mutable_data_ptr<float>());
-    for (int64_t b = 0; b < B; ++b)
-      level0_f32(f1.select(0, b), f2.select(0, b), static_cast<float>(scale), ptrs, hs, ws, b * HW1);
+    const GemmOperand f1 = gemm_operand(fmap1), f2 = gemm_operand(fmap2);
+    for (int64_t b = 0; b < B; ++b) level0_f32(f1, f2, b, static_cast<float>(scale), ptrs, hs, ws, b * HW1);
     return out;
   }
+  const at::Tensor f1 = fmap1.contiguous().view({B, C, HW1});
+  const at::Tensor f2 = fmap2.contiguous().view({B, C, HW2});
   at::Tensor level0 = out[0].view({B, HW1, HW2});
   for (int64_t b = 0; b < B; ++b) {
     at::Tensor dst = level0.select(0, b);

@@ -57,14 +57,25 @@ inline void store_tile(const CorrGemmProblem& p, const Vec (&acc)[kMr][kNv], int
   }
 }
 
-// Columns [col0, col0 + width) of the (depth, cols) row-major src into panel[k][0..width),
-// zeros after width up to panel_width.
-void pack_panel(const float* src, int64_t cols, int64_t depth, int64_t col0, int64_t width, int panel_width,
-                float* panel) {
-  for (int64_t k = 0; k < depth; ++k) {
-    float* dst = panel + k * panel_width;
-    std::memcpy(dst, src + k * cols + col0, static_cast<size_t>(width) * sizeof(float));
-    for (int64_t i = width; i < panel_width; ++i) dst[i] = 0.f;
+// Columns [col0, col0 + width) of src (element (k, j) at k * depth_stride + j * col_stride) into
+// panel[k][0..width), zeros after width up to panel_width.
+void pack_panel(const float* src, int64_t depth_stride, int64_t col_stride, int64_t depth, int64_t col0,
+                int64_t width, int panel_width, float* panel) {
+  if (col_stride == 1) {  // rows of columns: contiguous runs
+    for (int64_t k = 0; k < depth; ++k) {
+      float* dst = panel + k * panel_width;
+      std::memcpy(dst, src + k * depth_stride + col0, static_cast<size_t>(width) * sizeof(float));
+      for (int64_t i = width; i < panel_width; ++i) dst[i] = 0.f;
+    }
+    return;
+  }
+  for (int64_t i = 0; i < panel_width; ++i) {  // channels-last: each column's depth run is contiguous
+    if (i >= width) {
+      for (int64_t k = 0; k < depth; ++k) panel[k * panel_width + i] = 0.f;
+      continue;
+    }
+    const float* column = src + (col0 + i) * col_stride;
+    for (int64_t k = 0; k < depth; ++k) panel[k * panel_width + i] = column[k * depth_stride];
   }
 }
 
@@ -75,14 +86,16 @@ CorrGemmTile corr_gemm_tile() { return {kMr, kNr}; }
 void corr_gemm_pack_a(const CorrGemmProblem& p, int64_t begin, int64_t end, float* packed) {
   for (int64_t panel = begin; panel < end; ++panel) {
     const int64_t p0 = panel * kMr;
-    pack_panel(p.a, p.m, p.depth, p0, std::min<int64_t>(kMr, p.m - p0), kMr, packed + panel * p.depth * kMr);
+    pack_panel(p.a, p.a_depth_stride, p.a_col_stride, p.depth, p0, std::min<int64_t>(kMr, p.m - p0), kMr,
+               packed + panel * p.depth * kMr);
   }
 }
 
 void corr_gemm_pack_b(const CorrGemmProblem& p, int64_t begin, int64_t end, float* packed) {
   for (int64_t panel = begin; panel < end; ++panel) {
     const int64_t q0 = panel * kNr;
-    pack_panel(p.b, p.n, p.depth, q0, std::min<int64_t>(kNr, p.n - q0), kNr, packed + panel * p.depth * kNr);
+    pack_panel(p.b, p.b_depth_stride, p.b_col_stride, p.depth, q0, std::min<int64_t>(kNr, p.n - q0), kNr,
+               packed + panel * p.depth * kNr);
   }
 }
 

@@ -3,8 +3,8 @@
 //
 //   c[p][q] = scale * sum_{k < depth} a[k][p] b[k][q]
 //
-// with a = fmap1 (C x HW1) and b = fmap2 (C x HW2) of one image, both row-major, and c the
-// (HW1 x HW2) volume. Why not the BLAS: PyTorch's x86 wheels call MKL for float32 GEMMs, and
+// with a = fmap1 (C x HW1) and b = fmap2 (C x HW2) of one image, contiguous or channels-last
+// (read through strides while packing), and c the (HW1 x HW2) volume, row-major. Why not the BLAS: PyTorch's x86 wheels call MKL for float32 GEMMs, and
 // MKL runs its AVX2 code on AMD CPUs: on an AVX-512 AMD EPYC this GEMM ran at 223 GFLOP/s
 // there against 520 for oneDNN's convolutions (benchmarks/README.md, issue 29).
 //
@@ -22,9 +22,11 @@ namespace raft_msf {
 namespace isa {
 
 struct CorrGemmProblem {
-  const float* a;  // (depth, m) row-major
-  const float* b;  // (depth, n) row-major
+  const float* a;  // a[k][p] at a[k * a_depth_stride + p * a_col_stride]
+  const float* b;  // b[k][q] at b[k * b_depth_stride + q * b_col_stride]
   int64_t m, n, depth;
+  // Element strides: (m, 1) / (n, 1) for contiguous (C, H, W) maps, (1, depth) for channels-last.
+  int64_t a_depth_stride, a_col_stride, b_depth_stride, b_col_stride;
   float scale;
   float* c;        // (m, n) row-major
 };
