@@ -151,3 +151,12 @@ class TestCorrPyramidGemmIsa:
                 torch.set_num_threads(1)
                 b = corr_pyramid(f1, f2, 3)
             assert all(torch.equal(x, y) for x, y in zip(a, b)), cap
+
+    def test_channels_last_maps_give_the_contiguous_bits(self):
+        f1, f2 = _fmaps(2, 24, 9, 13, 10, 7)
+        cl1, cl2 = (f.contiguous(memory_format=torch.channels_last) for f in (f1, f2))
+        assert not cl1.is_contiguous()
+        for cap in supported_cpu_capabilities():
+            with cpu_capability_scope(cap):
+                a, b = corr_pyramid(f1, f2, 2), corr_pyramid(cl1, cl2, 2)
+            assert all(torch.equal(x, y) for x, y in zip(a, b)), cap
