@@ -5,7 +5,9 @@ A call's floor is the time its counted FLOPs (convolutions and matrix products, 
 the same run. Two floors, both float32 and with torch's threads:
 
 - ``peak``: every FLOP at the best of two probes: a 2048x2048 sgemm and a 128->128 3x3
-  convolution over a 128x416 map (channels-last, oneDNN). A real layer mix seldom runs faster on
+  convolution over a 128x416 map (channels-last, oneDNN), or at the call's own convolutions'
+  average rate alone where that is higher (``rates.peak_from == "layers"``: a probe timed in a slow
+  moment). A real layer mix seldom runs faster on
   the host, so a path's ``share_of_peak_floor`` (floor / its time) is at most about 1.
 - ``layers``: each of the call's convolutions (recorded at the aten level) timed alone at its own
   shape (channels-last input and weight, no autograd), times the number of calls, plus the matrix
@@ -134,6 +136,12 @@ def model_floor(call: Callable[[], object], reps: int = REPS) -> Dict[str, objec
     counts = collections.Counter(recorder.calls)
     layer_s = sum(n * conv.best_time(reps) for conv, n in counts.items())
     rates = peak_rates(reps)
+    # The peak is at least what the call's own convolutions reached alone: a probe timed in a slow
+    # moment (512 against the layers' 534 GFLOP/s once, AMD EPYC) must not lower the floor.
+    conv_flops = sum(conv.flops() for conv in recorder.calls)
+    if layer_s > 0 and conv_flops / layer_s > rates["peak_flop_per_s"]:
+        rates["peak_flop_per_s"] = conv_flops / layer_s
+        rates["peak_from"] = "layers"
     matmul_flops = flops["total"] - flops["by_op"].get("convolution", 0.0)
     layers_floor = layer_s + matmul_flops / rates["peak_flop_per_s"]
     return {
