@@ -200,7 +200,10 @@ def test_model_floor_records_every_convolution_the_counter_counts():
     assert f["peak_floor_s"] == pytest.approx(f["flops"]["total"] / f["rates"]["peak_flop_per_s"])
     assert f["layers_floor_s"] > f["flops"]["by_op"]["bmm"] / f["rates"]["peak_flop_per_s"]
     rates = f["rates"]
-    assert rates["peak_flop_per_s"] == max(rates["sgemm_flop_per_s"], rates["conv3x3_flop_per_s"]) > 0
+    layers_rate = f["recorded_conv_flops"] / (f["layers_floor_s"] - f["flops"]["by_op"]["bmm"] / rates["peak_flop_per_s"])
+    assert rates["peak_flop_per_s"] == pytest.approx(
+        max(rates["sgemm_flop_per_s"], rates["conv3x3_flop_per_s"], layers_rate), rel=1e-6)
+    assert f["peak_floor_s"] <= f["layers_floor_s"] + 1e-12
     assert compute_floor.shares(f, 2 * f["peak_floor_s"])["share_of_peak_floor"] == 0.5
 
 
