@@ -499,7 +499,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     # An application owns its process: keep freed memory for the next call of the same size
-    # (raft_msf.ops.memory: 3-14 % of an inference call on the AMD EPYC host).
+    # (raft_msf.ops.memory: 3-12 % of an inference call's time on the AMD EPYC Zen 5).
     from .ops import memory
 
     memory.keep_freed_memory()

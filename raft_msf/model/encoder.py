@@ -77,11 +77,7 @@ class ResidualBlock(nn.Module):
         y = self.relu(self.norm1(self.conv1(x)))
         y = self.relu(self.norm2(self.conv2(y)))
         skip = x if self.downsample is None else self.downsample(x)
-        if torch.is_grad_enabled():
-            return self.relu(skip + y)
-        # No graph to keep y for: add in place (IEEE addition commutes, so the same bits) and save a
-        # fresh map per block (13.6 MB at 1/2 resolution of a 256x832 image).
-        return self.relu(y.add_(skip))
+        return self.relu(skip + y)
 
 
 class BasicEncoder(nn.Module):

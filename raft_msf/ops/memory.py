@@ -12,8 +12,8 @@ The tensors of ATen's own ops (convolution outputs, activations) come from the C
 ``malloc``. With glibc's defaults a freed block above its mmap threshold, or at the top of a heap
 past its trim threshold, goes back to the operating system and the next block of that size page
 faults anew on every first write. :func:`keep_freed_memory` raises both thresholds, process-wide,
-so a loop of same-sized calls reuses its memory: the release-size model's snapshot inference ran
-3-13 % faster at 256x832 and 11-14 % at 376x1248, with 33-184 thousand page faults per call
+so a loop of same-sized calls reuses its memory: the release-size model's snapshot inference took
+3-12 % less time at 256x832 and 11-12 % at 376x1248 (AMD EPYC Zen 5), with 33-184 thousand page faults per call
 before and none after (alternating processes, AMD EPYC; benchmarks/README.md, issue 29). The
 ``raft-msf`` commands call it at start.
 """

@@ -40,19 +40,17 @@ def test_residual_block_downsample_only_when_needed():
     assert isinstance(ResidualBlock(8, 16, "batch", 2).downsample, nn.Sequential)
 
 
-@pytest.mark.parametrize("in_planes,stride", [(8, 1), (6, 2)])
-def test_residual_block_without_grad_adds_in_place_to_the_same_bits(in_planes, stride):
+def test_residual_block_leaves_the_maps_its_hooks_saw_as_they_were():
+    """The block's ReLU module runs three times; a forward hook on it (feature inspection) keeps its
+    outputs, which must not be changed afterwards by the block, with or without autograd."""
     torch.manual_seed(0)
-    block = ResidualBlock(in_planes, 8, "instance", stride)
-    x = torch.randn(2, in_planes, 12, 20)
-    with_grad = block(x.clone().requires_grad_())
+    block = ResidualBlock(8, 8, "instance", 1)
+    seen = []
+    block.relu.register_forward_hook(lambda module, args, out: seen.append((out, out.clone())))
     with torch.no_grad():
-        kept = x.clone()
-        without = block(kept)
-    assert torch.equal(with_grad.detach(), without)
-    assert torch.equal(kept, x), "the block's input must not be changed in place"
-    with torch.inference_mode():
-        assert torch.equal(block(x), without)
+        block(torch.randn(1, 8, 12, 20))
+    assert len(seen) == 3
+    assert all(torch.equal(kept, copy) for kept, copy in seen)
 
 
 def test_bad_arguments():

@@ -349,12 +349,12 @@ mutants:
     replacement: "bias = 0 * scale if conv.bias is None else conv.bias * scale"
     tests: [tests/model/test_encoder.py, tests/model/test_frozen.py]
     note: the folded convolution drops the batch norm's running mean
-  - id: residual_block_adds_into_its_input
+  - id: residual_block_adds_into_a_hooked_map
     file: raft_msf/model/encoder.py
-    original: "return self.relu(y.add_(skip))"
-    replacement: "return self.relu(skip.add_(y))"
+    original: "return self.relu(skip + y)"
+    replacement: "return self.relu(y.add_(skip))"
     tests: [tests/model/test_encoder.py]
-    note: the no-grad residual add writes into the block's input (the caller's tensor) instead of its own map
+    note: the residual add writes into the second ReLU's output, which a forward hook on the ReLU has kept
   - id: packed_gru_packs_the_wrong_weight
     file: raft_msf/model/update.py
     original: "weight_q=pack_weight(w_q, padding)"

@@ -127,6 +127,9 @@ void level0_f32(const GemmOperand& f1, const GemmOperand& f2, int64_t b, float s
   p.scale = scale;
   p.c = levels[0] + row0 * p.n;
   const int64_t a_panels = (p.m + tile.mr - 1) / tile.mr, b_panels = (p.n + tile.nr - 1) / tile.nr;
+  // Zero-filled first, though the packing writes every element: uninitialised buffers measured no
+  // faster (47x156: 59.7 / 64.9 ms against 56.3 / 61.7, two alternating builds, AMD EPYC Zen 5,
+  // 2 threads; why was not measured).
   std::vector<float> packed_a(static_cast<size_t>(a_panels * tile.mr * p.depth));
   std::vector<float> packed_b(static_cast<size_t>(b_panels * tile.nr * p.depth));
   at::parallel_for(0, a_panels, 16, [&](int64_t b, int64_t e) { gemm.pack_a(p, b, e, packed_a.data()); });

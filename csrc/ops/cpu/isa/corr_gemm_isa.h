@@ -4,9 +4,11 @@
 //   c[p][q] = scale * sum_{k < depth} a[k][p] b[k][q]
 //
 // with a = fmap1 (C x HW1) and b = fmap2 (C x HW2) of one image, contiguous or channels-last
-// (read through strides while packing), and c the (HW1 x HW2) volume, row-major. Why not the BLAS: PyTorch's x86 wheels call MKL for float32 GEMMs, and
-// MKL runs its AVX2 code on AMD CPUs: on an AVX-512 AMD EPYC this GEMM ran at 223 GFLOP/s
-// there against 520 for oneDNN's convolutions (benchmarks/README.md, issue 29).
+// (read through strides while packing), and c the (HW1 x HW2) volume, row-major.
+//
+// Why not the BLAS: PyTorch's x86 wheels call MKL for float32 GEMMs, and MKL runs its AVX2 code
+// on AMD CPUs: on the AVX-512 AMD EPYC (Zen 5) this GEMM ran at about 230 GFLOP/s in MKL against
+// 513-560 for oneDNN's 3x3 convolution and 480-490 here (benchmarks/README.md, issue 29).
 //
 // Layout (GotoBLAS style): a is packed into panels of kMr columns p (panel[k][i] = a[k][p0 + i]),
 // b into panels of kNr columns q, both zero-padded at the tail, so the micro-kernel reads two
