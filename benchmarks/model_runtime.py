@@ -47,8 +47,10 @@ Method:
     the FLOPs of each computation the paths run (raft_msf's pure-torch formulation, every iteration
     upsampled or the final one only; the release formulation) and measures this host's float32
     rates (benchmarks/compute_floor.py): the ``peak`` floor is the counted FLOPs at the best of a
-    2048^2 sgemm and a 128->128 3x3 convolution over a 128x416 map, the ``layers`` floor the model's
-    convolutions each timed alone at its own shape plus the matmuls at the sgemm rate. Each path
+    2048^2 sgemm, a 128->128 3x3 convolution over a 128x416 map and the model's convolutions' own
+    average rate, the ``layers`` floor the model's convolutions each timed alone at its own shape
+    plus the matmuls at the peak rate. With ``snapshot_final`` among the paths, one profiled call of
+    it is split by operator kind (``split``: where the time above the floor goes). Each path
     is reported as a share of both (floor / median time) under ``floors`` in the JSON.
   * Before timing, the kernel and bf16 cases run one release-formulation call in the same
     process and record the final full-resolution flow's mean end-point difference to it
