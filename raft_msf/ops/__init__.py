@@ -1,4 +1,4 @@
-"""Correlation, 3-D projection and upsampling ops of raft_msf.
+"""Correlation, 3-D projection, upsampling and normalisation ops of raft_msf.
 
 Every op runs the C++ CPU kernels for CPU tensors and the pure-torch reference
 (:mod:`raft_msf.ops.reference`) otherwise; see :mod:`raft_msf.ops._dispatch` for the switch.
@@ -9,6 +9,7 @@ from ._isa import cpu_capability, cpu_capability_scope, set_cpu_capability, supp
 from .correlation import AlternateCorrBlock, CorrBlock, corr_lookup, corr_lookup_alt, corr_pyramid
 from .correlation1d import AlternateCorrBlock1D, CorrBlock1D, corr1d_lookup, corr1d_lookup_alt, corr1d_pyramid
 from .memory import cached_bytes, empty_cache, keep_freed_memory
+from .normalization import instance_norm_
 from .upsampling import convex_upsample
 from .warping import bilinear_sample, forward_splat, project_scene_flow, warp_by_scene_flow
 
@@ -30,6 +31,7 @@ __all__ = [
     "cpu_capability_scope",
     "empty_cache",
     "forward_splat",
+    "instance_norm_",
     "keep_freed_memory",
     "project_scene_flow",
     "reference_mode",

@@ -426,3 +426,25 @@ class _NeighbourMix(torch.autograd.Function):
                 for k in range(neighbours):
                     grad_patches[i, :, k].copy_((grad[i] * weights[i, None, k]).sum(dim=1))
         return grad_weights, grad_patches
+
+
+__all__ += ["instance_norm"]
+
+
+def instance_norm(x: Tensor, residual: Optional[Tensor] = None, eps: float = 1e-5, relu: bool = False) -> Tensor:
+    """The value ``instance_norm_`` writes into x: act(act(IN(x)) + residual), act = ReLU when ``relu``.
+
+    IN is ``F.instance_norm`` without affine parameters or running statistics (per image and
+    channel over H x W, biased variance; a single pixel normalises to 0, where ``F.instance_norm``
+    refuses it); without a residual the result is act(IN(x)).
+    """
+    if x.numel() == 0:
+        return x.clone()
+    var, mean = torch.var_mean(x, dim=(2, 3), correction=0, keepdim=True)
+    y = (x - mean) * torch.rsqrt(var + eps)
+    if relu:
+        y = torch.relu(y)
+    if residual is None:
+        return y
+    y = y + residual
+    return torch.relu(y) if relu else y

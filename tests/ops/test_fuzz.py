@@ -64,6 +64,7 @@ COVERAGE = {
     "_set_cpu_capability": "test_fuzz_cpu_capability",
     # convex upsampling (the private backward runs through the public op's autograd)
     "convex_upsample": "test_fuzz_convex_upsample", "_convex_upsample_backward": "test_fuzz_convex_upsample",
+    "instance_norm_": "test_fuzz_instance_norm",
 }
 
 
@@ -647,6 +648,58 @@ def test_fuzz_convex_upsample(data):
     dim = data.draw(st.integers(0, 3), label="wrong dim")
     with pytest.raises(ValueError, match="mask must have shape"):
         _ops.convex_upsample(x, _shrink(mask, dim), factor, replicate)
+
+
+@FUZZ
+@given(data=st.data())
+def test_fuzz_instance_norm(data):
+    g = _gen(data)
+    dtype = data.draw(st.sampled_from(DTYPES), label="dtype")
+    b, c = data.draw(st.integers(0, 2), label="b"), data.draw(st.integers(0, 40), label="c")
+    h, w = data.draw(st.integers(0, 5), label="h"), data.draw(st.integers(0, 70), label="w")
+    scale = data.draw(st.sampled_from([1e-3, 1.0, 1e3]), label="scale")
+    shift = data.draw(st.sampled_from([0.0, 10.0, -1e3]), label="shift")
+    x = scale * torch.randn(b, c, h, w, generator=g, dtype=dtype) + shift
+    if x.numel() and data.draw(st.booleans(), label="non-finite"):  # (1e30 would overflow float32 squares, as in torch)
+        x.view(-1)[data.draw(st.integers(0, x.numel() - 1), label="where")] = data.draw(
+            st.sampled_from([math.nan, math.inf, -math.inf]), label="value")
+    x = x.contiguous(memory_format=torch.channels_last)
+    residual = None
+    if data.draw(st.booleans(), label="residual"):
+        residual = _layout(data, torch.randn(b, c, h, w, generator=g, dtype=dtype))
+    relu = data.draw(st.booleans(), label="relu")
+    eps = data.draw(st.sampled_from([1e-5, 1e-3, 1.0]), label="eps")
+    isa = data.draw(st.sampled_from(ops.supported_cpu_capabilities()), label="isa")
+
+    def run(threads=None):
+        y = x.clone(memory_format=torch.channels_last)
+        before = torch.get_num_threads()
+        try:
+            if threads:
+                torch.set_num_threads(threads)
+            with ops.cpu_capability_scope(isa), torch.no_grad():
+                ops.instance_norm_(y, residual, eps, relu)
+        finally:
+            torch.set_num_threads(before)
+        return y
+
+    out, single = run(), run(1)
+    assert out.shape == x.shape and out.is_contiguous(memory_format=torch.channels_last)
+    assert torch.equal(out.nan_to_num(1.5), single.nan_to_num(1.5)) and torch.equal(out.isnan(), single.isnan()), \
+        "1 thread: other bits"
+    ref = reference.instance_norm(x.double(), None if residual is None else residual.double(), eps, relu)
+    if out.numel():
+        # a NaN or an infinity in a channel makes the channel NaN, as in the reference
+        assert torch.equal(out.isnan(), ref.isnan()), "NaN in other places"
+        finite = ~ref.isnan()
+        bound = (1e-4 if dtype == torch.float32 else 1e-10) * max(1.0, ref[finite].abs().max().item() if finite.any() else 1.0)
+        torch.testing.assert_close(out[finite].double(), ref[finite], rtol=0, atol=bound)
+
+    # a residual of the wrong shape: a ValueError from the registered op, never a read past the buffer
+    if x.dim() == 4 and x.numel():
+        dim = data.draw(st.integers(0, 3), label="wrong dim")
+        with torch.no_grad(), pytest.raises(ValueError, match="residual must have the shape of x"):
+            _ops.instance_norm_(x.clone(memory_format=torch.channels_last), _shrink(x, dim), eps, relu)
 
 
 # ------------------------------------------------------------------------------------------------
