@@ -5,10 +5,11 @@ parameters. The fast CPU inference formulation lives here instead, behind one ex
 that returns a frozen object (as ``torch.jit.freeze`` or an OpenVINO compiled model do):
 
 - float32 on a CPU: the encoders run channels-last and image by image, the context encoder's
-  batch norms folded into its convolutions (:func:`~raft_msf.model.encoder.fold_batch_norms`);
+  batch norms folded into its convolutions (:func:`~raft_msf.model.encoder.fold_batch_norms`),
+  norms, activations and residual adds fused (:class:`~raft_msf.model.fused_encoder.FusedEncoder`);
   the disparity-init head and the update block run with their convolution weights packed once
-  for oneDNN (:func:`~raft_msf.model.packed.pack_convolutions`), the update block's heads on a
-  channels-last hidden state;
+  for oneDNN, activations as its post-ops (:func:`~raft_msf.model.packed.pack_convolutions`),
+  the update block's heads on a channels-last hidden state;
 - bfloat16 on a CPU: the same stages as :class:`~raft_msf.model.bf16.Bf16Stage` copies;
 - other devices: a frozen copy running the plain formulation.
 
@@ -34,7 +35,8 @@ from torch.nn.utils.weight_norm import WeightNorm
 
 from .bf16 import Bf16Stage, cpu_has_native_bf16
 from .encoder import BasicEncoder, fold_batch_norms
-from .packed import pack_convolutions
+from .fused_encoder import FusedEncoder
+from .packed import pack_convolutions, packing_available
 from .raft_msf import RAFTMSF, SceneFlowOutput
 
 __all__ = ["InferenceModel", "optimize", "as_inference_model"]
@@ -62,12 +64,16 @@ def _run_channels_last(encoder, x: Tensor) -> Tensor:
 
 
 def _float32_stage(module: nn.Module) -> nn.Module:
-    """The float32 CPU copy of a stage: an encoder with its batch norms folded, the 1/8-resolution
-    stages (disparity-init head, update block) with every convolution's weight packed for oneDNN.
-    The encoders stay unpacked: packed, they measured no faster (fnet alone 0.94x, cnet 1.02x, a
-    whole 256x832 call 1.00x; AMD EPYC, benchmarks/README.md)."""
+    """The float32 CPU copy of a stage: an encoder with its batch norms folded and, where oneDNN's
+    ops work, its norms, activations and residual adds fused (:class:`FusedEncoder`); the
+    1/8-resolution stages (disparity-init head, update block) with every convolution's weight
+    packed for oneDNN and their activations as its post-ops. The encoders' weights stay unpacked:
+    packed, they measured no faster (fnet alone 0.94x, cnet 1.02x, a whole 256x832 call 1.00x;
+    AMD EPYC, benchmarks/README.md)."""
     if isinstance(module, BasicEncoder):
         folded = fold_batch_norms(module)
+        if packing_available() and FusedEncoder.supports(folded):
+            return FusedEncoder(folded)
         return copy.deepcopy(folded) if folded is module else folded
     return pack_convolutions(module)
 

@@ -20,6 +20,7 @@ from raft_msf.inference import predict
 from raft_msf.model import InferenceModel, RAFTMSF, load_config, optimize
 from raft_msf.model import frozen as frozen_module
 from raft_msf.model import raft_msf as raft_msf_module
+from raft_msf.model.fused_encoder import FusedEncoder
 from raft_msf.model.packed import PackedConv2d, packing_available
 from tests.model._builders import TINY, intrinsics, smooth_pair, tiny_model
 
@@ -166,6 +167,10 @@ def test_the_snapshot_takes_the_fast_formulation():
     fast = optimize(model)
     assert not any(isinstance(m, nn.BatchNorm2d) for m in fast.cnet.modules())  # folded
     assert any(isinstance(m, nn.BatchNorm2d) for m in model.cnet.modules())  # the original kept
+    assert type(fast.fnet) is FusedEncoder and type(fast.cnet) is FusedEncoder  # norms, ReLUs and adds fused
+    assert "norms=instance" in repr(fast.fnet) and "norms=none" in repr(fast.cnet)
+    activations = [m for m in fast.update_block.modules() if isinstance(m, (nn.ReLU, nn.LeakyReLU))]
+    assert [type(m).__name__ for m in activations] == ["ReLU"]  # the motion encoder's last (not in a Sequential)
     for name in ("fnet", "cnet", "disp_init_head", "update_block"):  # the 1/8-resolution stages packed
         assert any(isinstance(m, PackedConv2d) for m in getattr(fast, name).modules()) == (
             name in ("disp_init_head", "update_block")), name
