@@ -12,19 +12,27 @@ block) for float32 CPU inference, where the update block's many small convolutio
 per-call reorder most (the 7x7 ones over 1 and 3 state channels: 0.93 -> 0.61 and 1.20 -> 0.48 ms,
 AMD EPYC, 2 threads, a development script; benchmarks/README.md). Training, autograd, other devices and ``torch.compile``
 keep the modules as they are.
+
+A convolution directly followed by a ReLU or LeakyReLU in an ``nn.Sequential`` is packed with
+that activation as oneDNN's post-op (applied while the output tile is in registers, one pass
+over the map fewer) and the activation module becomes an ``nn.Identity``: the same bits as the
+convolution and the activation one after the other (oneDNN applies the same max / slope).
 """
 
 from __future__ import annotations
 
 import copy
 import functools
-from typing import Any, List
+from typing import Any, List, Optional, Tuple
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
 __all__ = ["PackedConv2d", "packing_available", "pack_convolutions"]
+
+#: Activation modules a PackedConv2d takes as its post-op (exact types: a subclass may change forward).
+POST_OP_ACTIVATIONS = (nn.ReLU, nn.LeakyReLU)
 
 
 def _ops() -> Any:
@@ -33,8 +41,9 @@ def _ops() -> Any:
 
 @functools.lru_cache(maxsize=None)
 def _packing_works() -> bool:
-    """One small packed convolution against ``F.conv2d``: the ops are private to torch, so a build
-    without them, or a version whose signatures differ, turns packing off instead of failing."""
+    """One small packed convolution, with and without a post-op, against ``F.conv2d``: the ops are
+    private to torch, so a build without them, or a version whose signatures differ, turns packing
+    off instead of failing."""
     ops = _ops()
     if not (torch.backends.mkldnn.is_available() and hasattr(ops, "_reorder_convolution_weight")
             and hasattr(ops, "_convolution_pointwise")):
@@ -45,8 +54,12 @@ def _packing_works() -> bool:
     try:
         with torch.no_grad():
             packed = ops._reorder_convolution_weight(w, [1, 1], [1, 1], [1, 1], 1)
+            want = F.conv2d(x, w, b, padding=1)
             got = ops._convolution_pointwise(x, packed, b, [1, 1], [1, 1], [1, 1], 1, "none", [], "")
-            return bool(torch.allclose(got, F.conv2d(x, w, b, padding=1), rtol=1e-4, atol=1e-5))
+            # the post-ops pack_convolutions uses
+            leaky = ops._convolution_pointwise(x, packed, b, [1, 1], [1, 1], [1, 1], 1, "leaky_relu", [0.1], "")
+            return bool(torch.allclose(got, want, rtol=1e-4, atol=1e-5)
+                        and torch.allclose(leaky, F.leaky_relu(want, 0.1), rtol=1e-4, atol=1e-5))
     except (RuntimeError, TypeError, ValueError):
         return False
 
@@ -63,14 +76,50 @@ def pack_weight(weight: Tensor, padding: List[int]) -> Tensor:
         return _ops()._reorder_convolution_weight(weight, padding, [1, 1], [1, 1], 1)
 
 
-def packed_conv2d(x: Tensor, weight: Tensor, padding: List[int]) -> Tensor:
-    """``F.conv2d(x, W, padding=padding)`` for a weight ``pack_weight(W, padding)``; no bias, no autograd.
+@functools.lru_cache(maxsize=None)
+def _binary_add_works() -> bool:
+    """oneDNN's convolution with an added map (its binary post-op) against ``F.conv2d`` + add, once."""
+    w = torch.linspace(-1.0, 1.0, 2 * 3 * 3 * 3).reshape(2, 3, 3, 3)
+    x = torch.linspace(-1.0, 1.0, 3 * 5 * 6).reshape(1, 3, 5, 6).contiguous(memory_format=torch.channels_last)
+    add = torch.linspace(-2.0, 2.0, 2 * 5 * 6).reshape(1, 2, 5, 6).contiguous(memory_format=torch.channels_last)
+    try:
+        with torch.no_grad():
+            got = _ops()._convolution_pointwise(x, add, pack_weight(w, [1, 1]), None, [1, 1], [1, 1], [1, 1], 1,
+                                                "add", None, None, [], None)
+            return bool(torch.allclose(got, F.conv2d(x, w, padding=1) + add, rtol=1e-4, atol=1e-5))
+    except (RuntimeError, TypeError, ValueError):
+        return False
+
+
+def packed_conv2d(x: Tensor, weight: Tensor, padding: List[int], add: Optional[Tensor] = None) -> Tensor:
+    """``F.conv2d(x, W, padding=padding)`` (``+ add``) for a weight ``pack_weight(W, padding)``; no bias, no autograd.
+
+    An ``add`` of the output's shape in channels-last is summed by oneDNN as a post-op (one pass
+    over the output fewer, the same bits); any other (a broadcast bias, another layout) by ``add_``.
 
     Shape:
         - x: (B, C_in, H, W) float32 CPU, best channels-last (other layouts are converted first).
+        - add: broadcastable to the output, optional.
         - Output: (B, C_out, H, W), channels-last.
     """
-    return _ops()._convolution_pointwise(x, weight, None, padding, [1, 1], [1, 1], 1, "none", [], "")
+    ops = _ops()
+    if add is not None and add.dim() == 4 and add.shape[0] == x.shape[0] and add.shape[2:] == x.shape[2:] \
+            and add.shape[1] == weight.shape[0] and add.is_contiguous(memory_format=torch.channels_last) \
+            and add.dtype == torch.float32 and _binary_add_works():
+        return ops._convolution_pointwise(x, add, weight, None, padding, [1, 1], [1, 1], 1, "add", None, None, [], None)
+    y = ops._convolution_pointwise(x, weight, None, padding, [1, 1], [1, 1], 1, "none", [], "")
+    return y if add is None else y.add_(add)
+
+
+def _post_op(activation: Optional[nn.Module]) -> Tuple[str, List[float]]:
+    """oneDNN's name and scalars of a post-op activation (None: "none")."""
+    if activation is None:
+        return "none", []
+    if type(activation) is nn.ReLU:
+        return "relu", []
+    if type(activation) is nn.LeakyReLU:
+        return "leaky_relu", [float(activation.negative_slope)]
+    raise ValueError(f"activation must be None, nn.ReLU or nn.LeakyReLU, got {activation!r}")
 
 
 def _packable(conv: nn.Module) -> bool:
@@ -88,16 +137,19 @@ class PackedConv2d(nn.Module):
 
     Args:
         conv: a float32 CPU ``nn.Conv2d`` with zero padding given as numbers.
+        activation: None, or an ``nn.ReLU`` / ``nn.LeakyReLU`` applied to the output as oneDNN's
+            post-op (``activation(conv(x))`` in one pass).
 
     Shape:
         - Input: (B, C_in, H, W), any memory format.
         - Output: (B, C_out, H_out, W_out) as ``conv`` computes it, channels-last.
     """
 
-    def __init__(self, conv: nn.Conv2d):
+    def __init__(self, conv: nn.Conv2d, activation: Optional[nn.Module] = None):
         super().__init__()
         if not _packable(conv):
             raise ValueError(f"conv must be a float32 CPU nn.Conv2d with numeric zero padding, got {conv!r}")
+        self.post_op, self.post_op_scalars = _post_op(activation)
         self.in_channels, self.out_channels = conv.in_channels, conv.out_channels
         self.kernel_size, self.groups = conv.kernel_size, conv.groups
         self.stride, self.padding, self.dilation = conv.stride, conv.padding, conv.dilation
@@ -135,27 +187,41 @@ class PackedConv2d(nn.Module):
             raise RuntimeError("PackedConv2d is inference-only (no autograd); use the original nn.Conv2d")
         if x.dtype != torch.float32 or x.device.type != "cpu" or not torch.backends.mkldnn.enabled:
             # the packed weight serves float32 CPU oneDNN only
-            return F.conv2d(x, self.weight.to(x), None if self.bias is None else self.bias.to(x),
-                            self.stride, self.padding, self.dilation, self.groups)
+            y = F.conv2d(x, self.weight.to(x), None if self.bias is None else self.bias.to(x),
+                         self.stride, self.padding, self.dilation, self.groups)
+            if self.post_op == "relu":
+                return F.relu(y)
+            return F.leaky_relu(y, self.post_op_scalars[0]) if self.post_op == "leaky_relu" else y
         return _ops()._convolution_pointwise(
             x, self.packed_weight, self.bias, self._list(self.padding), self._list(self.stride),
-            self._list(self.dilation), self.groups, "none", [], "")
+            self._list(self.dilation), self.groups, self.post_op, self.post_op_scalars, "")
 
     def extra_repr(self) -> str:
+        post_op = "" if self.post_op == "none" else f", post_op={self.post_op}{tuple(self.post_op_scalars) or ''}"
         return (f"{self.in_channels}, {self.out_channels}, kernel_size={self.kernel_size}, stride={self.stride}, "
-                f"padding={self.padding}, dilation={self.dilation}, groups={self.groups}, bias={self.bias is not None}")
+                f"padding={self.padding}, dilation={self.dilation}, groups={self.groups}, "
+                f"bias={self.bias is not None}{post_op}")
 
 
 def pack_convolutions(module: nn.Module) -> nn.Module:
     """A copy of ``module`` with every packable ``nn.Conv2d`` (float32, CPU, zero padding) a :class:`PackedConv2d`.
 
-    Other convolutions stay as they are; so does everything when :func:`packing_available` is
+    A packable convolution followed by an ``nn.ReLU`` or ``nn.LeakyReLU`` in an ``nn.Sequential``
+    takes it as its post-op, and the activation's place holds an ``nn.Identity``. Other
+    convolutions stay as they are; so does everything when :func:`packing_available` is
     False. The copy is for inference: build it again after the original's weights change
     (:class:`~raft_msf.model.derived.DerivedCopy` does).
     """
     packed = copy.deepcopy(module)
     if not packing_available():
         return packed
+    for sequential in [m for m in packed.modules() if isinstance(m, nn.Sequential)]:
+        names = list(sequential._modules)
+        for name, next_name in zip(names, names[1:]):
+            conv, activation = sequential._modules[name], sequential._modules[next_name]
+            if _packable(conv) and type(activation) in POST_OP_ACTIVATIONS:
+                sequential._modules[name] = PackedConv2d(conv, activation)
+                sequential._modules[next_name] = nn.Identity()
     targets = [(parent, name, child) for parent in packed.modules() for name, child in parent.named_children()
                if _packable(child)]
     for parent, name, child in targets:

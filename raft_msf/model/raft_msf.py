@@ -279,6 +279,8 @@ class RAFTMSF(nn.Module):
             corr_fn = block(fmap1, fmap2, num_levels=cfg.corr_levels, radius=cfg.corr_radius)
         with record_function("raft_msf.encoders"):
             net, inp = torch.split(ctx, [cfg.hidden_dim, cfg.context_dim], dim=1)
+            if self._heads_channels_last():  # a channel slice of a channels-last map: dense first (vectorised tanh)
+                net = net.contiguous(memory_format=torch.channels_last)
             net = torch.tanh(net)
             inp = torch.relu(inp)
             disp_logit = self._stage("disp_init_head")(fmap1).float()

@@ -165,25 +165,26 @@ class SepConvGRU(nn.Module):
                           self._prepare_pass(context, self.convz2, self.convr2, self.convq2))
 
     @staticmethod
-    def _conv(x: Tensor, weight: Tensor, padding: Tuple[int, int]) -> Tensor:
+    def _conv(x: Tensor, weight: Tensor, padding: Tuple[int, int], context: Tensor) -> Tensor:
+        """conv(x) + context: a new map (the context's share of the convolution and the biases added)."""
         if weight.is_mkldnn:
-            return packed_conv2d(x, weight, list(padding))
-        return F.conv2d(x, weight, padding=padding)
+            return packed_conv2d(x, weight, list(padding), context)
+        return F.conv2d(x, weight, padding=padding).add_(context)
 
     def _pass(self, h: Tensor, motion: Tensor, p: GRUPass) -> Tensor:
         padding = (p.weight_q.shape[-2] // 2, p.weight_q.shape[-1] // 2)
         x = torch.cat([h, motion], dim=1)
         # in place on the convolutions' fresh outputs (no new map per step; the same values)
-        zr = self._conv(x, p.weight_zr, padding).add_(p.context_zr).sigmoid_()
+        zr = self._conv(x, p.weight_zr, padding, p.context_zr).sigmoid_()
         z, r = zr.split(self.hidden_dim, dim=1)
         # autograd: the zr convolution keeps x for its backward; training mode: the no-grad passes
         # of training (the right view's) keep training's float bits; torch.compile: inductor, which
         # fuses these ops itself, computed a wrong estimate with the in-place write into x (torch 2.13)
         if torch.is_grad_enabled() or self.training or torch.compiler.is_compiling():
-            q = torch.tanh(self._conv(torch.cat([r * h, motion], dim=1), p.weight_q, padding).add_(p.context_q))
+            q = torch.tanh(self._conv(torch.cat([r * h, motion], dim=1), p.weight_q, padding, p.context_q))
         else:  # x is free again: its hidden part becomes r * h in place
             x[:, :self.hidden_dim].mul_(r)
-            q = _tanh_(self._conv(x, p.weight_q, padding).add_(p.context_q))
+            q = _tanh_(self._conv(x, p.weight_q, padding, p.context_q))
         return torch.lerp(h, q, z)
 
     def step(self, h: Tensor, motion: Tensor, context: GRUContext) -> Tensor:

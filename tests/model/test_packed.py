@@ -6,6 +6,7 @@ import io
 import pytest
 import torch
 from torch import nn
+from torch.nn import functional as F
 
 from raft_msf.model import packed as packed_module
 from raft_msf.model.packed import PackedConv2d, pack_convolutions, packing_available
@@ -180,3 +181,62 @@ def test_a_packed_motion_encoder_returns_one_channels_last_map():
     assert got.is_contiguous(memory_format=torch.channels_last)
     torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
     assert torch.equal(got[:, -6:], torch.cat([flow, disp, sf], dim=1))
+
+
+@pytest.mark.parametrize("activation", [nn.ReLU(), nn.ReLU(inplace=True), nn.LeakyReLU(0.1), nn.LeakyReLU(0.3)])
+@pytest.mark.parametrize("kwargs", CONVS[:4])
+def test_packed_conv_with_a_post_op_equals_the_conv_then_the_activation(kwargs, activation):
+    torch.manual_seed(0)
+    conv = nn.Conv2d(**kwargs)
+    packed = PackedConv2d(conv, activation)
+    x = torch.randn(2, kwargs["in_channels"], 13, 22).contiguous(memory_format=torch.channels_last)
+    with torch.no_grad():
+        plain = PackedConv2d(conv)(x)
+        want, got = activation(plain.clone()), packed(x)
+    assert (got < 0).any() == isinstance(activation, nn.LeakyReLU)
+    assert torch.equal(got, want)  # oneDNN's post-op: the same max / slope on the same sums
+    assert f"post_op={packed.post_op}" in repr(packed)
+    with torch.no_grad():  # the dense fallback applies the activation too
+        dense = packed(x.double())
+    torch.testing.assert_close(dense, activation(conv.double()(x.double())), rtol=1e-6, atol=1e-6)
+
+
+def test_packed_conv_refuses_other_activations():
+    with pytest.raises(ValueError, match="activation must be None, nn.ReLU or nn.LeakyReLU, got GELU"):
+        PackedConv2d(nn.Conv2d(4, 4, 3), nn.GELU())
+
+
+def test_pack_convolutions_fuses_a_following_activation_of_a_sequential():
+    torch.manual_seed(0)
+
+    class Shifted(nn.ReLU):  # a subclass may change forward: not fused
+        def forward(self, x):
+            return super().forward(x - 1.0)
+
+    net = nn.Sequential(nn.Conv2d(3, 8, 3, padding=1), nn.ReLU(inplace=True), nn.Conv2d(8, 8, 3, padding=1),
+                        nn.LeakyReLU(0.1), nn.Conv2d(8, 8, 1), Shifted(), nn.ReLU(), nn.Conv2d(8, 4, 1))
+    packed = pack_convolutions(net)
+    assert [type(m).__name__ for m in packed] == ["PackedConv2d", "Identity", "PackedConv2d", "Identity",
+                                                   "PackedConv2d", "Shifted", "ReLU", "PackedConv2d"]
+    assert [m.post_op for m in packed if isinstance(m, PackedConv2d)] == ["relu", "leaky_relu", "none", "none"]
+    assert type(net[1]) is nn.ReLU  # the original is not touched
+    x = torch.randn(2, 3, 10, 12)
+    with torch.no_grad():
+        torch.testing.assert_close(packed(x), net(x), rtol=1e-5, atol=1e-5)
+
+
+def test_packed_conv2d_adds_a_map_as_onednn_post_op_with_the_bits_of_add():
+    from raft_msf.model.packed import _binary_add_works, pack_weight, packed_conv2d
+
+    torch.manual_seed(0)
+    w = torch.randn(12, 8, 1, 5)
+    x = torch.randn(2, 8, 7, 9).contiguous(memory_format=torch.channels_last)
+    packed = pack_weight(w, [0, 2])
+    plain = packed_conv2d(x, packed, [0, 2])
+    assert _binary_add_works()
+    for add in (torch.randn(2, 12, 7, 9).contiguous(memory_format=torch.channels_last),  # the post-op
+                torch.randn(2, 12, 7, 9),  # contiguous: add_
+                torch.randn(1, 12, 1, 1)):  # a broadcast bias: add_
+        got = packed_conv2d(x, packed, [0, 2], add)
+        assert torch.equal(got, plain + add) and got.is_contiguous(memory_format=torch.channels_last)
+        torch.testing.assert_close(got, F.conv2d(x, w, padding=(0, 2)) + add, rtol=1e-5, atol=1e-5)
