@@ -2,7 +2,7 @@
 #include <torch/library.h>
 
 TORCH_LIBRARY_FRAGMENT(raft_msf, m) {
-  m.def("corr_lookup(Tensor[] pyramid, Tensor coords, int radius) -> Tensor");
+  m.def("corr_lookup(Tensor[] pyramid, Tensor coords, int radius, bool channels_last=False) -> Tensor");
   m.def(
       "_corr_lookup_backward(Tensor grad, Tensor[] pyramid, Tensor coords, int radius, bool need_pyramid, "
       "bool need_coords) -> (Tensor[], Tensor)");

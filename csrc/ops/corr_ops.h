@@ -22,11 +22,14 @@
 //   input gives zeros for the gradient that needs it. Computed per level by linearity
 //   (level l = scale * fmap1^T pool_l(fmap2)), so no level-0-sized gradient is formed.
 //
-// corr_lookup(pyramid, coords, radius) -> Tensor
+// corr_lookup(pyramid, coords, radius, channels_last=False) -> Tensor
 //   Args:
 //     pyramid: L >= 1 tensors (B*H1*W1, h_l, w_l), h_l, w_l >= 1, same dtype as coords.
 //     coords (B, 2, H1, W1): lookup centres in level-0 pixels; level l uses coords / 2^l.
 //     radius r >= 0.
+//     channels_last: the output in channels-last memory (each query's L*K*K values
+//       contiguous, what a channels-last convolution reads) instead of contiguous; the same
+//       values, bit for bit.
 //   Returns:
 //     (B, L*K*K, H1, W1); channel l*K*K + a*K + b = level l bilinearly sampled at
 //     (x/2^l + a - r, y/2^l + b - r), zero outside the map; NaN/Inf centres give zeros.

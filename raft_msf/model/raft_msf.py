@@ -303,7 +303,9 @@ class RAFTMSF(nn.Module):
                     disp_lookup = self._disp_fraction(logit_in)
                 coords, flow8 = project_scene_flow(disp_lookup, sf, K8, cfg.baseline)
             with record_function("raft_msf.corr_lookup"):
-                corr = corr_fn(coords.detach())
+                # channels-last in the snapshot: the motion encoder's first (packed) convolution reads it
+                # as is (the plain call keeps RAFT's block signature, corr_fn(coords))
+                corr = corr_fn(coords.detach(), channels_last=True) if channels_last else corr_fn(coords.detach())
             output = itr == iters - 1 or not final_only
             with record_function("raft_msf.update"), self._autocast(fmap1):
                 net, mask, delta_logit, delta_sf = self._stage("update_block")(

@@ -206,7 +206,7 @@ def _check_pyramid(pyramid: Sequence[Tensor], coords: Tensor, radius: int) -> Li
     return pyramid
 
 
-def corr_lookup(pyramid: List[Tensor], coords: Tensor, radius: int = 4) -> Tensor:
+def corr_lookup(pyramid: List[Tensor], coords: Tensor, radius: int = 4, channels_last: bool = False) -> Tensor:
     """Radius-r bilinear window lookup in every level of a correlation pyramid.
 
     Args:
@@ -214,22 +214,28 @@ def corr_lookup(pyramid: List[Tensor], coords: Tensor, radius: int = 4) -> Tenso
         coords: (Tensor[B, 2, H1, W1]) centres in level-0 target pixels, x first; level l
             samples at coords / 2^l. NaN/Inf centres sample zeros.
         radius: r >= 0 (window K x K, K = 2r + 1).
+        channels_last: return the output in channels-last memory (each query's L*K*K values
+            contiguous: what a channels-last convolution reads without a copy); the same values.
 
     Returns:
         (Tensor[B, L*K*K, H1, W1]): channel l*K*K + a*K + b is level l at
         (x/2^l + a - r, y/2^l + b - r), bilinear (align_corners=True), zero outside.
-        Differentiable in the pyramid levels and in coords.
+        Contiguous, or channels-last with ``channels_last``. Differentiable in the pyramid
+        levels and in coords.
     """
     pyramid = _check_pyramid(pyramid, coords, radius)
     if use_reference(coords, *pyramid):
-        return reference.corr_lookup(pyramid, coords, radius)
-    return _ops.corr_lookup(pyramid, coords, radius)
+        out = reference.corr_lookup(pyramid, coords, radius)
+        return out.contiguous(memory_format=torch.channels_last) if channels_last else out
+    return _ops.corr_lookup(pyramid, coords, radius, bool(channels_last))
 
 
 @torch.library.register_fake("raft_msf::corr_lookup")
-def _corr_lookup_fake(pyramid, coords, radius):
+def _corr_lookup_fake(pyramid, coords, radius, channels_last=False):
     b, _, h1, w1 = coords.shape
     k = 2 * radius + 1
+    if channels_last:
+        return coords.new_empty(b, h1, w1, len(pyramid) * k * k).permute(0, 3, 1, 2)
     return coords.new_empty(b, len(pyramid) * k * k, h1, w1)
 
 
@@ -240,7 +246,7 @@ def _corr_lookup_backward_fake(grad, pyramid, coords, radius, need_pyramid, need
 
 
 def _corr_lookup_setup(ctx, inputs, output):
-    pyramid, coords, radius = inputs
+    pyramid, coords, radius = inputs[:3]
     # Levels are needed for their shapes (level grads) or values (coords grad); saving keeps no copy.
     ctx.save_for_backward(coords, *pyramid)
     ctx.radius = radius
@@ -251,7 +257,8 @@ def _corr_lookup_backward(ctx, grad):
     # In backward, needs_input_grad mirrors the inputs' structure: a list of bools for the pyramid.
     need_pyramid, need_coords = any(ctx.needs_input_grad[0]), bool(ctx.needs_input_grad[1])
     glevels, gcoords = _ops._corr_lookup_backward(grad, pyramid, coords, ctx.radius, need_pyramid, need_coords)
-    return (list(glevels) if need_pyramid else [None] * len(pyramid)), (gcoords if need_coords else None), None
+    grads = (list(glevels) if need_pyramid else [None] * len(pyramid)), (gcoords if need_coords else None), None, None
+    return grads[:len(ctx.needs_input_grad)]  # one per argument passed (channels_last may be left out)
 
 
 torch.library.register_autograd("raft_msf::corr_lookup", _corr_lookup_backward, setup_context=_corr_lookup_setup)
@@ -524,7 +531,9 @@ class CorrBlock:
             pyramid and lookup, differentiated by autograd (gradients to fmap1, fmap2, coords).
 
     ``block(coords)`` with coords (Tensor[B, 2, H1, W1]) returns (Tensor[B, L*K*K, H1, W1]);
-    ``block.out_channels`` is L*K*K; ``block.corr_pyramid`` holds the levels.
+    ``block(coords, channels_last=True)`` the same values in channels-last memory (written so by
+    the kernel without autograd or in the dense mode, else a copy); ``block.out_channels`` is
+    L*K*K; ``block.corr_pyramid`` holds the levels.
     """
 
     def __init__(
@@ -584,35 +593,37 @@ class CorrBlock:
             self._fused_operands = (fmap1_cl, pooled)
         return self._fused_operands
 
-    def _reference_lookup(self, coords: Tensor) -> Tensor:
+    def _reference_lookup(self, coords: Tensor, channels_last: bool) -> Tensor:
         """The pure-torch stand-in of the kernel modes, gradients to fmap1 and fmap2 included (the
         kernel modes' levels carry no autograd of their own)."""
         if self._reference_pyramid is None:
             fmap1, fmap2 = self._fmaps
             self._reference_pyramid = reference.corr_pyramid(fmap1, fmap2, self.num_levels, self.scale)
-        return corr_lookup(self._reference_pyramid, coords, self.radius)
+        return corr_lookup(self._reference_pyramid, coords, self.radius, channels_last)
 
-    def __call__(self, coords: Tensor) -> Tensor:
+    def __call__(self, coords: Tensor, channels_last: bool = False) -> Tensor:
         if self._mode == "dense":
-            return corr_lookup(self.corr_pyramid, coords, self.radius)
+            return corr_lookup(self.corr_pyramid, coords, self.radius, channels_last)
         if use_reference(coords):
-            return self._reference_lookup(coords)
+            return self._reference_lookup(coords, channels_last)
         _check_pyramid(self.corr_pyramid, coords, self.radius)
         b, h1, w1 = self._batch_hw
         _check_coords(coords, b, h1, w1)
         if self._mode == "deferred" and not torch.compiler.is_compiling():
             if not torch.is_grad_enabled():
-                return _ops.corr_lookup(self.corr_pyramid, coords, self.radius)
-            return _BlockLookupFn.apply(self._token, coords, self.radius, self._state, *self.corr_pyramid)
-        fmap1_cl, fmap2_cl = self._fused()
-        return _ops._corr_lookup_fused(self.corr_pyramid, fmap1_cl, fmap2_cl, coords, self.radius)
+                return _ops.corr_lookup(self.corr_pyramid, coords, self.radius, bool(channels_last))
+            out = _BlockLookupFn.apply(self._token, coords, self.radius, self._state, *self.corr_pyramid)
+        else:
+            fmap1_cl, fmap2_cl = self._fused()
+            out = _ops._corr_lookup_fused(self.corr_pyramid, fmap1_cl, fmap2_cl, coords, self.radius)
+        return out.contiguous(memory_format=torch.channels_last) if channels_last else out
 
 
 class AlternateCorrBlock:
     """Drop-in for RAFT's ``AlternateCorrBlock``: the output of :class:`CorrBlock` without the volume.
 
-    Same arguments and output as :class:`CorrBlock`; each call runs :func:`corr_lookup_alt`
-    (memory O(B*C*H*W), gradients to fmap1, fmap2 and coords).
+    Same arguments and output as :class:`CorrBlock` (``channels_last=True``: a channels-last copy);
+    each call runs :func:`corr_lookup_alt` (memory O(B*C*H*W), gradients to fmap1, fmap2 and coords).
     """
 
     def __init__(self, fmap1: Tensor, fmap2: Tensor, num_levels: int = 4, radius: int = 4, scale: Optional[float] = None):
@@ -624,5 +635,6 @@ class AlternateCorrBlock:
         self.scale = _resolve_scale(scale, fmap1.shape[1])
         self.fmap1, self.fmap2 = fmap1, fmap2
 
-    def __call__(self, coords: Tensor) -> Tensor:
-        return corr_lookup_alt(self.fmap1, self.fmap2, coords, self.num_levels, self.radius, self.scale)
+    def __call__(self, coords: Tensor, channels_last: bool = False) -> Tensor:
+        out = corr_lookup_alt(self.fmap1, self.fmap2, coords, self.num_levels, self.radius, self.scale)
+        return out.contiguous(memory_format=torch.channels_last) if channels_last else out

@@ -364,3 +364,52 @@ class TestCorrBlockDeferred:
             (weights, coords, f1.detach(), f2.detach(), 3, 2, 0.25, True, True),
             test_utils=("test_schema", "test_faketensor"),
         )
+
+
+class TestCorrLookupChannelsLast:
+    """channels_last=True: the same values, bit for bit, in channels-last memory (the snapshot's layout)."""
+
+    @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+    @pytest.mark.parametrize("radius", [0, 1, 4])
+    def test_the_same_bits_in_channels_last_memory(self, isa, dtype, radius):
+        torch.manual_seed(0)
+        _, _, pyramid, coords = _setup(b=2, c=5, h1=5, w1=19, h2=9, w2=13, levels=3, dtype=dtype)
+        coords[0, :, 0, 0] = float("nan")  # an inactive window: zeros in both layouts
+        want = corr_lookup(pyramid, coords, radius)
+        got = corr_lookup(pyramid, coords, radius, channels_last=True)
+        assert got.shape == want.shape and got.is_contiguous(memory_format=torch.channels_last)
+        assert torch.equal(got, want)
+        with reference_mode(True):
+            ref = corr_lookup(pyramid, coords, radius, channels_last=True)
+        assert ref.is_contiguous(memory_format=torch.channels_last)
+        assert_close(got, ref)
+
+    def test_gradients_and_opcheck(self):
+        torch.manual_seed(0)
+        _, _, pyramid, coords = _setup(dtype=torch.float64)
+        leaves = [t.clone().requires_grad_() for t in (*pyramid, coords)]
+        for channels_last in (False, True):
+            out = corr_lookup(leaves[:-1], leaves[-1], 2, channels_last=channels_last)
+            grads = torch.autograd.grad(out, leaves, torch.ones_like(out))
+            if channels_last:
+                assert all(torch.equal(g, w) for g, w in zip(grads, want))
+            want = grads
+        for flag in (False, True):
+            torch.library.opcheck(torch.ops.raft_msf.corr_lookup.default,
+                                  ([t.detach().clone().requires_grad_() for t in pyramid], coords.clone(), 2, flag))
+
+    @pytest.mark.parametrize("mode", [True, "per_lookup", False])
+    @pytest.mark.parametrize("grad", [False, True])
+    def test_blocks_take_the_flag(self, mode, grad):
+        from raft_msf.ops import AlternateCorrBlock
+
+        torch.manual_seed(0)
+        f1, f2, _, coords = _setup()
+        with torch.set_grad_enabled(grad):
+            a, b = f1.clone().requires_grad_(grad), f2.clone().requires_grad_(grad)
+            block = CorrBlock(a, b, 3, 2, fused_backward=mode)
+            want, got = block(coords), block(coords, channels_last=True)
+            assert got.is_contiguous(memory_format=torch.channels_last) and torch.equal(got, want)
+            alt = AlternateCorrBlock(a, b, 3, 2)
+            got_alt = alt(coords, channels_last=True)
+            assert got_alt.is_contiguous(memory_format=torch.channels_last) and torch.equal(got_alt, alt(coords))

@@ -137,7 +137,7 @@ void check_lookup_args(at::TensorList pyramid, const at::Tensor& coords, int64_t
 template <typename scalar_t>
 void lookup_forward_impl(const std::vector<const scalar_t*>& levels, const std::vector<int64_t>& hs,
                          const std::vector<int64_t>& ws, const scalar_t* coords, scalar_t* out, int64_t B,
-                         int64_t HW1, int64_t radius) {
+                         int64_t HW1, int64_t radius, bool channels_last) {
   using acc_t = at::opmath_type<scalar_t>;
   const int64_t L = static_cast<int64_t>(levels.size());
   const int64_t K = 2 * radius + 1, K1 = K + 1, KK = K * K;
@@ -176,14 +176,16 @@ void lookup_forward_impl(const std::vector<const scalar_t*>& levels, const std::
       const int64_t b = n / HW1, p = n - b * HW1;
       const acc_t x = static_cast<acc_t>(coords[(2 * b) * HW1 + p]);
       const acc_t y = static_cast<acc_t>(coords[(2 * b + 1) * HW1 + p]);
-      scalar_t* out_n = out + b * L * KK * HW1 + p;
+      // channel c of level l: out_n[(l * KK + c) * stride]
+      const int64_t stride = channels_last ? 1 : HW1;
+      scalar_t* out_n = channels_last ? out + n * L * KK : out + b * L * KK * HW1 + p;
       for (int64_t l = 0; l < L; ++l) {
         const int64_t h = hs[l], w = ws[l];
         const acc_t inv = acc_t(1) / static_cast<acc_t>(int64_t(1) << l);
         const auto win = corr::make_window<acc_t>(x * inv, y * inv, h, w, radius);
-        scalar_t* o = out_n + l * KK * HW1;
+        scalar_t* o = out_n + l * KK * stride;
         if (!win.active) {
-          for (int64_t c = 0; c < KK; ++c) o[c * HW1] = scalar_t(0);
+          for (int64_t c = 0; c < KK; ++c) o[c * stride] = scalar_t(0);
           continue;
         }
         const scalar_t* row = levels[l] + n * h * w;
@@ -203,18 +205,21 @@ void lookup_forward_impl(const std::vector<const scalar_t*>& levels, const std::
             for (int64_t i = ilo; i < ihi; ++i) v[i * K1 + j] = static_cast<acc_t>(r[i]);
           }
         }
-        corr::combine_window(v.data(), win, K, o, HW1);
+        corr::combine_window(v.data(), win, K, o, stride);
       }
     }
   });
 }
 
-at::Tensor corr_lookup_cpu(at::TensorList pyramid, const at::Tensor& coords_in, int64_t radius) {
+at::Tensor corr_lookup_cpu(at::TensorList pyramid, const at::Tensor& coords_in, int64_t radius, bool channels_last) {
   check_lookup_args(pyramid, coords_in, radius);
   const int64_t B = coords_in.size(0), H1 = coords_in.size(2), W1 = coords_in.size(3);
   const int64_t L = static_cast<int64_t>(pyramid.size());
   const int64_t K = 2 * radius + 1;
-  at::Tensor out = corr::empty_big({B, L * K * K, H1, W1}, coords_in.options());
+  // channels-last: (B, H1, W1, L*K*K) in memory, seen as (B, L*K*K, H1, W1)
+  at::Tensor out = channels_last
+                       ? corr::empty_big({B, H1, W1, L * K * K}, coords_in.options()).permute({0, 3, 1, 2})
+                       : corr::empty_big({B, L * K * K, H1, W1}, coords_in.options());
   if (out.numel() == 0) return out;
   at::Tensor coords = coords_in.contiguous();
   std::vector<at::Tensor> levels;
@@ -229,6 +234,7 @@ at::Tensor corr_lookup_cpu(at::TensorList pyramid, const at::Tensor& coords_in, 
     for (auto& t : levels) lv.push_back({t.const_data_ptr<float>(), nullptr, t.size(1), t.size(2)});
     isa::LookupProblem p = make_problem(lv, coords, radius);
     p.out = out.mutable_data_ptr<float>();
+    p.out_channels_last = channels_last;
     lookup_forward_f32(p);
     return out;
   }
@@ -236,7 +242,7 @@ at::Tensor corr_lookup_cpu(at::TensorList pyramid, const at::Tensor& coords_in, 
     std::vector<const scalar_t*> ptrs;
     for (auto& t : levels) ptrs.push_back(t.const_data_ptr<scalar_t>());
     lookup_forward_impl<scalar_t>(ptrs, hs, ws, coords.const_data_ptr<scalar_t>(), out.mutable_data_ptr<scalar_t>(), B,
-                                  H1 * W1, radius);
+                                  H1 * W1, radius, channels_last);
   });
   return out;
 }
@@ -358,7 +364,7 @@ at::Tensor corr_lookup_fused_cpu(at::TensorList pyramid, const at::Tensor& fmap1
                                  const at::Tensor& coords, int64_t radius) {
   check_lookup_args(pyramid, coords, radius);
   corr::check_fused_operands(fmap1_cl, fmap2_cl, coords, radius, &pyramid);  // what its backward reads
-  return corr_lookup_cpu(pyramid, coords, radius);
+  return corr_lookup_cpu(pyramid, coords, radius, false);
 }
 
 }  // namespace

@@ -305,7 +305,15 @@ void lookup_forward(const LookupProblem& p, int64_t tile_begin, int64_t tile_end
         }
       }
       // All of the tile's rows are written before they are read back (no store-to-load stall).
-      buffer_to_channels(s.buf, s.QS, KK, s.chan_fwd, c.nq, p.out + (c.b * L + l) * KK * p.hw1 + c.p0, p.hw1);
+      if (p.out_channels_last) {  // each query's KK channels of this level, contiguous: row position pos -> chan_fwd[pos]
+        for (int64_t q = 0; q < c.nq; ++q) {
+          const float* row = s.buf + q * s.QS;
+          float* o = p.out + (n0 + q) * L * KK + l * KK;
+          for (int64_t pos = 0; pos < KK; ++pos) o[s.chan_fwd[pos]] = row[pos];
+        }
+      } else {
+        buffer_to_channels(s.buf, s.QS, KK, s.chan_fwd, c.nq, p.out + (c.b * L + l) * KK * p.hw1 + c.p0, p.hw1);
+      }
     }
   }
 }

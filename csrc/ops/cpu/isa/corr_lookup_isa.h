@@ -33,7 +33,8 @@ struct LookupProblem {
   const float* coords;      // (B, 2, H1*W1) contiguous
   int64_t batch, hw1, radius;
   int64_t tile;             // queries per tile (lookup_tile_size)
-  float* out;               // forward: (B, L*K*K, H1*W1) contiguous
+  float* out;               // forward: (B, L*K*K, H1*W1) contiguous, or (B, H1*W1, L*K*K) (out_channels_last)
+  bool out_channels_last;
   const float* grad_out;    // backward: (B, L*K*K, H1*W1) contiguous
   float* grad_coords;       // backward with need_coords: (B, 2, H1*W1) contiguous
   bool need_pyramid, need_coords;
