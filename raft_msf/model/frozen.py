@@ -38,6 +38,7 @@ from .encoder import BasicEncoder, fold_batch_norms
 from .fused_encoder import FusedEncoder
 from .packed import pack_convolutions, packing_available
 from .raft_msf import RAFTMSF, SceneFlowOutput
+from .update import UpdateBlock, pack_update_block
 
 __all__ = ["InferenceModel", "optimize", "as_inference_model"]
 
@@ -75,6 +76,8 @@ def _float32_stage(module: nn.Module) -> nn.Module:
         if packing_available() and FusedEncoder.supports(folded):
             return FusedEncoder(folded)
         return copy.deepcopy(folded) if folded is module else folded
+    if isinstance(module, UpdateBlock):
+        return pack_update_block(module)
     return pack_convolutions(module)
 
 

@@ -6,16 +6,17 @@ small CPU model uses the same classes.
 
 from __future__ import annotations
 
+import copy
 from typing import NamedTuple, Optional, Sequence, Tuple
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from .packed import PackedConv2d, pack_weight, packed_conv2d
+from .packed import PackedConv2d, pack_convolutions, pack_weight, packed_conv2d, packable, packing_available
 from .upsample import bilinear_mask_logits
 
-__all__ = ["MotionEncoder", "GRUPass", "GRUContext", "SepConvGRU", "UpdateHead", "UpdateBlock"]
+__all__ = ["MotionEncoder", "GRUPass", "GRUContext", "SepConvGRU", "UpdateHead", "UpdateBlock", "pack_update_block"]
 
 #: Raw state channels the motion encoder appends to its features: induced flow (2), disparity (1), scene flow (3).
 STATE_CHANNELS = 6
@@ -57,6 +58,10 @@ class MotionEncoder(nn.Module):
     def forward(self, corr: Tensor, flow: Tensor, disp: Tensor, sf: Tensor) -> Tensor:
         features = torch.cat([self.corr(corr), self.flow(flow), self.disp(disp), self.sf(sf)], dim=1)
         motion = self.relu(self.conv(features))
+        if motion.shape[1] == self.conv.out_channels + STATE_CHANNELS:
+            # the snapshot's output convolution (pack_update_block) left its last channels (zeros) for the states
+            motion[:, -STATE_CHANNELS:] = torch.cat([flow, disp, sf], dim=1)
+            return motion
         if motion.is_contiguous(memory_format=torch.channels_last) and not motion.is_contiguous():
             # packed convolutions (a snapshot): one channels-last map (the concatenation along the
             # channels of the (B, H, W, C) views), so the GRU does not convert the result again
@@ -275,3 +280,20 @@ class UpdateBlock(nn.Module):
         if need_mask:
             mask = self.mask(heads_in.detach() if self.mask_detach else heads_in)
         return net, mask, self.disp_head(heads_in), self.sf_head(heads_in)
+
+
+def pack_update_block(block: UpdateBlock) -> UpdateBlock:
+    """The float32 CPU inference copy of an update block (the original is not touched).
+
+    :func:`~raft_msf.model.packed.pack_convolutions` of it, and the motion encoder's output
+    convolution packed with its ReLU as post-op and ``STATE_CHANNELS`` zero output channels
+    appended, into which the encoder writes the raw states instead of concatenating them (the
+    same values; the 128-channel convolution also ran faster than the 122-channel one). Without
+    oneDNN packing, the copy as :func:`pack_convolutions` makes it.
+    """
+    packed = copy.deepcopy(block)
+    encoder = packed.encoder
+    if packing_available() and packable(encoder.conv) and type(encoder.relu) is nn.ReLU:
+        encoder.conv = PackedConv2d(encoder.conv, encoder.relu, pad_outputs=STATE_CHANNELS)
+        encoder.relu = nn.Identity()
+    return pack_convolutions(packed)

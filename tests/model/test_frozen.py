@@ -169,8 +169,8 @@ def test_the_snapshot_takes_the_fast_formulation():
     assert any(isinstance(m, nn.BatchNorm2d) for m in model.cnet.modules())  # the original kept
     assert type(fast.fnet) is FusedEncoder and type(fast.cnet) is FusedEncoder  # norms, ReLUs and adds fused
     assert "norms=instance" in repr(fast.fnet) and "norms=none" in repr(fast.cnet)
-    activations = [m for m in fast.update_block.modules() if isinstance(m, (nn.ReLU, nn.LeakyReLU))]
-    assert [type(m).__name__ for m in activations] == ["ReLU"]  # the motion encoder's last (not in a Sequential)
+    assert not any(isinstance(m, (nn.ReLU, nn.LeakyReLU)) for m in fast.update_block.modules())  # all post-ops
+    assert fast.update_block.encoder.conv.pad_outputs == 6  # room for the raw states
     for name in ("fnet", "cnet", "disp_init_head", "update_block"):  # the 1/8-resolution stages packed
         assert any(isinstance(m, PackedConv2d) for m in getattr(fast, name).modules()) == (
             name in ("disp_init_head", "update_block")), name

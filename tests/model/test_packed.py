@@ -240,3 +240,37 @@ def test_packed_conv2d_adds_a_map_as_onednn_post_op_with_the_bits_of_add():
         got = packed_conv2d(x, packed, [0, 2], add)
         assert torch.equal(got, plain + add) and got.is_contiguous(memory_format=torch.channels_last)
         torch.testing.assert_close(got, F.conv2d(x, w, padding=(0, 2)) + add, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("activation", [None, nn.ReLU(), nn.LeakyReLU(0.1)])
+@pytest.mark.parametrize("bias", [True, False])
+def test_padded_outputs_are_zero_channels_after_the_convolutions(activation, bias):
+    torch.manual_seed(0)
+    conv = nn.Conv2d(8, 10, 3, padding=1, bias=bias)
+    x = torch.randn(2, 8, 7, 9).contiguous(memory_format=torch.channels_last)
+    padded = PackedConv2d(conv, activation, pad_outputs=6)
+    with torch.no_grad():
+        want, got, dense = PackedConv2d(conv, activation)(x), padded(x), padded(x.double())
+    assert got.shape == (2, 16, 7, 9) and got.is_contiguous(memory_format=torch.channels_last)
+    torch.testing.assert_close(got[:, :10], want, rtol=1e-6, atol=1e-6)  # another width, maybe other blocking
+    assert torch.equal(got[:, 10:], torch.zeros(2, 6, 7, 9)) and torch.equal(dense[:, 10:], torch.zeros_like(dense[:, 10:]))
+    assert "pad_outputs=6" in repr(padded) and set(padded.state_dict()) == ({"weight", "bias"} if bias else {"weight"})
+    with pytest.raises(ValueError, match="pad_outputs must be an integer >= 0, got -1"):
+        PackedConv2d(conv, pad_outputs=-1)
+
+
+def test_pack_update_block_writes_the_states_into_the_motion_convs_padding():
+    from raft_msf.model.update import STATE_CHANNELS, UpdateBlock, pack_update_block
+
+    torch.manual_seed(0)
+    block = UpdateBlock(18, hidden_dim=8, context_dim=5, motion_corr_dims=(16, 12), motion_state_dims=(8, 4),
+                        motion_dim=16, head_dims=(8, 4), mask_dim=8, upsample_factor=2).eval()
+    fast = pack_update_block(block)
+    assert fast.encoder.conv.pad_outputs == STATE_CHANNELS and type(fast.encoder.relu) is nn.Identity
+    assert type(block.encoder.conv) is nn.Conv2d and type(block.encoder.relu) is nn.ReLU  # the original kept
+    corr, flow, disp, sf = torch.randn(2, 18, 7, 9), torch.randn(2, 2, 7, 9), torch.randn(2, 1, 7, 9), torch.randn(2, 3, 7, 9)
+    with torch.no_grad():
+        want, got = block.encoder(corr, flow, disp, sf), fast.encoder(corr, flow, disp, sf)
+    assert got.shape == want.shape == (2, 16, 7, 9) and got.is_contiguous(memory_format=torch.channels_last)
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+    assert torch.equal(got[:, -STATE_CHANNELS:], torch.cat([flow, disp, sf], dim=1))
