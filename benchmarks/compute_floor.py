@@ -115,12 +115,17 @@ class _RecordConvolutions(TorchDispatchMode):
         return func(*args, **(kwargs or {}))
 
 
+def conv_probe() -> "Conv":
+    """The convolution probe: PROBE_CHANNELS -> PROBE_CHANNELS 3x3 over a PROBE_HW map."""
+    return Conv((1, PROBE_CHANNELS, *PROBE_HW), (PROBE_CHANNELS, PROBE_CHANNELS, 3, 3), True, (1, 1), (1, 1), (1, 1), 1)
+
+
 def peak_rates(reps: int = REPS) -> Dict[str, float]:
     """Float32 FLOP/s of the two probes: a SGEMM_N^2 sgemm and a PROBE_CHANNELS 3x3 conv over PROBE_HW."""
     a, b = torch.randn(SGEMM_N, SGEMM_N), torch.randn(SGEMM_N, SGEMM_N)
     sgemm = 2.0 * SGEMM_N**3 / _best_time(lambda: a @ b, reps)
-    shape = (1, PROBE_CHANNELS, *PROBE_HW)
-    probe = Conv(shape, (PROBE_CHANNELS, PROBE_CHANNELS, 3, 3), True, (1, 1), (1, 1), (1, 1), 1)
+    probe = conv_probe()
+    shape = probe.in_shape
     conv = probe.flops() / probe.best_time(reps)
     return {"sgemm_flop_per_s": sgemm, "conv3x3_flop_per_s": conv, "peak_flop_per_s": max(sgemm, conv),
             "sgemm_n": SGEMM_N, "conv_probe_shape": list(shape), "threads": torch.get_num_threads()}
@@ -165,8 +170,12 @@ SPLIT_KINDS = {
     "convolutions": ("aten::mkldnn_convolution", "mkldnn::_convolution_pointwise", "aten::convolution",
                      "aten::_convolution", "aten::conv2d", "aten::thnn_conv2d", "aten::_slow_conv2d_forward"),
     "correlation": ("raft_msf::corr_pyramid", "raft_msf::corr_lookup", "raft_msf::corr_lookup_alt"),
-    "norms": ("aten::native_batch_norm", "aten::instance_norm", "aten::batch_norm"),
+    "norms": ("aten::native_batch_norm", "aten::instance_norm", "aten::batch_norm", "raft_msf::instance_norm_"),
     "copies and concatenation": ("aten::copy_", "aten::cat", "aten::contiguous", "aten::clone"),
+    # the activations and the GRU's gates (what a fused gate kernel would take on)
+    "elementwise": ("aten::relu", "aten::relu_", "aten::clamp_min", "aten::clamp_min_", "aten::leaky_relu",
+                    "aten::sigmoid", "aten::sigmoid_", "aten::tanh", "aten::tanh_", "aten::lerp", "aten::mul",
+                    "aten::mul_", "aten::add", "aten::add_", "aten::sub", "aten::sub_", "aten::_add_relu_"),
 }
 
 

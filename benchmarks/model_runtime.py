@@ -90,7 +90,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Dict, List
+from typing import Dict, List, Optional
 
 LABELS = ("raft_msf.encoders", "raft_msf.corr_pyramid", "raft_msf.corr_lookup", "raft_msf.geometry",
           "raft_msf.update", "raft_msf.upsample")
@@ -107,6 +107,8 @@ FINAL_ONLY_PATHS = ("final", "release_final", "snapshot_final")
 ONNX_PATHS = ("onnxruntime", "openvino")
 #: The eager path that computes what the ONNX graph computes (the final iteration only).
 ONNX_BASELINE = "final"
+#: Repetitions of the convolution probe in each interleaved round (the best counts; ~10 ms each).
+PROBE_REPS_PER_ROUND = 3
 
 
 def _rss_mib() -> float:
@@ -277,8 +279,15 @@ def _interleaved_case(args: Dict, queue) -> None:
             raise AssertionError(f"{path} path disagrees with the release formulation: {checks[path]}")
     clock = time.process_time if args["cpu_time"] else time.perf_counter
     times = {path: [] for path in args["paths"]}
+    # the floor's convolution probe timed in every round too: a share per round is then immune to the
+    # host's speed drifting between this process and the floor's (a shared host's does, by 5 % and more)
+    import compute_floor
+
+    probe = compute_floor.conv_probe()
+    probe_rates = []
     for rnd in range(args["interleave"]):
         k = rnd % len(args["paths"])
+        probe_rates.append(probe.flops() / probe.best_time(PROBE_REPS_PER_ROUND))
         for path in args["paths"][k:] + args["paths"][:k]:
             t0 = clock()
             call(path)
@@ -315,6 +324,7 @@ def _interleaved_case(args: Dict, queue) -> None:
         "check_vs_release": checks, "compile_and_first_call_s": compile_s,
         "final_vs_release_final": like_for_like, "onnx": onnx_info, "vs_final": vs_final,
         "snapshot_vs_plain": vs_plain or None, "snapshot_final_vs_onnx": vs_onnx or None,
+        "probe_flop_per_s_per_round": [round(r) for r in probe_rates],
     })
 
 
@@ -393,8 +403,13 @@ def _floor_case(args: Dict, queue) -> None:
     queue.put({"size": [h, w], "threads": torch.get_num_threads(), "floors": floors, "split": split})
 
 
-def _floor_report(size, paths: List[str], median_s: Dict[str, float], args) -> Dict:
-    """Run the floor case of ``size``, print it and each path's share of it; the JSON entry."""
+def _floor_report(size, paths: List[str], median_s: Dict[str, float], args,
+                  interleaved: Optional[Dict] = None) -> Dict:
+    """Run the floor case of ``size``, print it and each path's share of it; the JSON entry.
+
+    With an ``interleaved`` result, also each path's share per round against the convolution probe
+    timed in that round (its counted FLOPs at the probe's rate over its time), and their median.
+    """
     import compute_floor
 
     floor = _run_case({"size": size, "paths": paths, "iters": args.iters, "threads": args.threads,
@@ -416,6 +431,7 @@ def _floor_report(size, paths: List[str], median_s: Dict[str, float], args) -> D
               f"{split['convolutions_s']:.3f} s at {split['conv_flop_per_s'] / 1e9:.0f} GFLOP/s ({conv_rate:.0%} of the "
               f"probe); the other {rest:.3f} s ({rest / split['wall_s']:.0%}): correlation {split['correlation_s']:.3f}, "
               f"norms {split['norms_s']:.3f}, copies and concatenation {split['copies and concatenation_s']:.3f}, "
+              f"elementwise {split['elementwise_s']:.3f}, "
               f"other operators {split['other_operators_s']:.3f}, outside the operators (Python, dispatch, "
               f"profiler) {split['outside_operators_s']:.3f} s", flush=True)
     floor["share"] = {}
@@ -425,6 +441,14 @@ def _floor_report(size, paths: List[str], median_s: Dict[str, float], args) -> D
             floor["share"][path] = {"floor": _floor_kind(path), **share}
             print(f"{tag} {path}: {median_s[path]:.3f} s = {share['share_of_peak_floor']:.0%} of the float32 peak "
                   f"floor, {share['share_of_layers_floor']:.0%} of the layers floor ({_floor_kind(path)})", flush=True)
+            rates = (interleaved or {}).get("probe_flop_per_s_per_round")
+            if rates:
+                flops = floor["floors"][_floor_kind(path)]["flops"]["total"]
+                per_round = [round(flops / rate / t, 3) for rate, t in zip(rates, interleaved["times_s"][path])]
+                floor["share"][path]["share_of_round_probe_floor_per_round"] = per_round
+                floor["share"][path]["share_of_round_probe_floor"] = round(statistics.median(per_round), 3)
+                print(f"{tag} {path}: {statistics.median(per_round):.0%} of the floor at the probe timed in each "
+                      f"round ({min(rates) / 1e9:.0f}-{max(rates) / 1e9:.0f} GFLOP/s), per round {per_round}", flush=True)
     return floor
 
 
@@ -614,7 +638,7 @@ def _main_interleaved(args, sizes) -> int:
             print(f"{size[0]}x{size[1]} snapshot_final (what predict runs) vs {path}: median {entry['speedup']:.2f}x "
                   f"over {args.interleave} interleaved rounds {entry['ratio_per_round']}  (median "
                   f"{r['median_s']['snapshot_final']:.3f} s vs {r['median_s'][path]:.3f} s)", flush=True)
-    floors = [] if args.no_floor else [_floor_report(r["size"], list(args.paths), r["median_s"], args)
+    floors = [] if args.no_floor else [_floor_report(r["size"], list(args.paths), r["median_s"], args, r)
                                        for r in results]
     report = {"benchmark": "model_runtime", "mode": "interleaved", "config": args.config, "quick": args.quick,
               "malloc": args.malloc,

@@ -208,21 +208,21 @@ def test_model_floor_records_every_convolution_the_counter_counts():
 
 
 def test_time_split_sums_the_call_by_operator_kind():
-    """One profiled call: the kinds and the rest add up to its wall time; a convolution, a concatenation
-    and a relu land in their kinds, and the convolution rate is its counted FLOPs over its time."""
+    """One profiled call: the kinds and the rest add up to its wall time; a convolution, a concatenation,
+    a relu and a sigmoid land in their kinds, and the convolution rate is its counted FLOPs over its time."""
     torch.manual_seed(0)
     conv = torch.nn.Conv2d(8, 16, 3, padding=1)
     x = torch.randn(1, 8, 64, 96)
 
     def call():
         y = torch.relu(conv(x))
-        return torch.cat([y, y], dim=1)
+        return torch.cat([y, y.sigmoid()], dim=1)
 
     with torch.no_grad(), FlopCounterMode(display=False) as counter:
         call()
     split = compute_floor.time_split(call, counter.get_total_flops())
     kinds = [f"{kind}_s" for kind in compute_floor.SPLIT_KINDS] + ["other_operators_s", "outside_operators_s"]
     assert sum(split[k] for k in kinds) == pytest.approx(split["wall_s"], abs=5e-4)
-    assert split["convolutions_s"] > 0 and split["copies and concatenation_s"] > 0 and split["other_operators_s"] > 0
-    assert split["correlation_s"] == 0 and split["norms_s"] == 0
+    assert split["convolutions_s"] > 0 and split["copies and concatenation_s"] > 0 and split["elementwise_s"] > 0
+    assert split["other_operators_s"] >= 0 and split["correlation_s"] == 0 and split["norms_s"] == 0
     assert split["conv_flop_per_s"] == pytest.approx(counter.get_total_flops() / split["convolutions_s"], rel=1e-2)

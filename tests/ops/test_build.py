@@ -167,6 +167,13 @@ def test_model_runtime_benchmark_interleaved_rounds(tmp_path):
         assert share["share_of_peak_floor"] == pytest.approx(
             floor["floors"][kind]["peak_floor_s"] / result["median_s"][path], abs=1e-3)
         assert f"{path}: " in out and "of the float32 peak floor" in out
+        # the share per round against the convolution probe timed in that round
+        rates = result["probe_flop_per_s_per_round"]
+        assert len(rates) == 3 and min(rates) > 0
+        want = [floor["floors"][kind]["flops"]["total"] / r / t for r, t in zip(rates, result["times_s"][path])]
+        assert share["share_of_round_probe_floor_per_round"] == pytest.approx(want, abs=2e-3)
+        assert min(want) - 1e-3 <= share["share_of_round_probe_floor"] <= max(want) + 1e-3
+    assert "of the floor at the probe timed in each round" in out
     root = Path(raft_msf.__file__).resolve().parents[1]
     bad = subprocess.run([sys.executable, str(root / "benchmarks" / "model_runtime.py"), "--quick", "--interleave", "2",
                           "--paths", "kernel"], capture_output=True, text=True, timeout=120, cwd=root)
