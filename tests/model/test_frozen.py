@@ -212,7 +212,10 @@ def test_a_snapshot_does_not_follow_the_original_and_a_new_one_does():
     _close(optimize(model)(*pair), changed, **FLOAT32)
 
 
-def test_pruning_weight_norm_and_parametrizations_are_baked_in():
+@pytest.mark.parametrize("onednn", [True, False])  # off: the folded encoders run as nn.Conv2d modules
+def test_pruning_weight_norm_and_parametrizations_are_baked_in(onednn, monkeypatch):
+    if not onednn:
+        monkeypatch.setattr(torch.backends.mkldnn, "enabled", False)
     model = tiny_model().eval()
     prune.l1_unstructured(model.update_block.disp_head[0], "weight", amount=0.5)
     # a pruned convolution whose batch norm the snapshot folds into it: a pruning hook left in the

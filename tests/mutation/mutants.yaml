@@ -49,8 +49,8 @@ mutants:
   # ---- the recurrence (raft_msf/model) -----------------------------------------------------
   - id: recurrence_lookup_at_unmoved_grid
     file: raft_msf/model/raft_msf.py
-    original: "corr = corr_fn(coords.detach())"
-    replacement: "corr = corr_fn((coords - flow8).detach())"
+    original: "corr = corr_fn(coords.detach(), channels_last=True) if channels_last else corr_fn(coords.detach())"
+    replacement: "corr = corr_fn((coords - flow8).detach(), channels_last=True) if channels_last else corr_fn((coords - flow8).detach())"
     tests: [tests/model/test_golden_recurrence.py]
     note: the lookup coordinates are never updated (always the pixel grid)
   - id: recurrence_sf_update_scale_ignored
@@ -391,3 +391,47 @@ mutants:
     replacement: "    parts = [encoder(image.contiguous(memory_format=torch.channels_last)).contiguous() for image in x.split(1)]"
     tests: [tests/model/test_channels_last.py]
     note: the snapshot's encoders hand back contiguous maps (a copy each, and the GRU converts the context back)
+
+  # ---- the snapshot's fused formulation (issue 29, 2026-12-24) -------------------------------
+  - id: fused_encoder_downsample_norm_gets_a_relu
+    file: raft_msf/model/fused_encoder.py
+    original: "skip = y if downsample is None else self._conv(y, downsample, relu=False)"
+    replacement: "skip = y if downsample is None else self._conv(y, downsample, relu=True)"
+    tests: [tests/model/test_fused_encoder.py]
+    note: the stride-2 blocks' skip (conv1x1 + norm) gets a ReLU RAFT's block does not have
+  - id: fused_encoder_residual_without_outer_relu
+    file: raft_msf/model/fused_encoder.py
+    original: "return torch.ops.aten._add_relu_(y, residual) if relu else y.add_(residual)"
+    replacement: "return y.add_(residual)"
+    tests: [tests/model/test_fused_encoder.py]
+    note: the folded (context) encoder's ReLU(skip + y) loses its ReLU (the downsample skips can be negative)
+  - id: packed_post_op_dropped
+    file: raft_msf/model/packed.py
+    original: "sequential._modules[name] = PackedConv2d(conv, activation)"
+    replacement: "sequential._modules[name] = PackedConv2d(conv)"
+    tests: [tests/model/test_packed.py]
+    note: pack_convolutions replaces a Sequential's activation by an Identity without fusing it
+  - id: motion_states_written_in_the_wrong_order
+    file: raft_msf/model/update.py
+    original: "motion[:, -STATE_CHANNELS:] = torch.cat([flow, disp, sf], dim=1)"
+    replacement: "motion[:, -STATE_CHANNELS:] = torch.cat([flow, sf, disp], dim=1)"
+    tests: [tests/model/test_packed.py, tests/model/test_frozen.py]
+    note: the snapshot's motion encoder writes the raw states into its padding in another order than the concatenation
+  - id: instance_norm_wrapper_drops_relu
+    file: raft_msf/ops/normalization.py
+    original: "_ops.instance_norm_(x, residual, float(eps), bool(relu))"
+    replacement: "_ops.instance_norm_(x, residual, float(eps), False)"
+    tests: [tests/ops/test_instance_norm.py]
+    note: instance_norm_ on the CPU ignores relu=True
+  - id: instance_norm_reference_drops_the_last_relu
+    file: raft_msf/ops/reference.py
+    original: "    return torch.relu(y) if relu else y\n"
+    replacement: "    return y\n"
+    tests: [tests/ops/test_instance_norm.py]
+    note: the reference's ReLU(skip + y) loses its ReLU
+  - id: corr_lookup_reference_ignores_channels_last
+    file: raft_msf/ops/correlation.py
+    original: "        return out.contiguous(memory_format=torch.channels_last) if channels_last else out\n    return _ops.corr_lookup("
+    replacement: "        return out\n    return _ops.corr_lookup("
+    tests: [tests/ops/test_corr_lookup.py]
+    note: corr_lookup's reference path returns a contiguous map when channels-last was asked for
