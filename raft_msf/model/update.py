@@ -13,6 +13,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from ..ops.gates import gru_gates_, gru_update_
 from .packed import PackedConv2d, pack_convolutions, pack_weight, packed_conv2d, packable, packing_available
 from .upsample import bilinear_mask_logits
 
@@ -121,7 +122,10 @@ class SepConvGRU(nn.Module):
     conv_r's weights stacked along the output channels), the update is ``torch.lerp(h, q, z)``.
     In eval mode without autograd, r * h is written into the hidden part of the [h, motion]
     input in place and float32 tanh is computed as 2 sigmoid(2x) - 1 (:func:`_tanh_`, within 2e-7).
-    The parameters stay the six separate convs (the released state-dict layout).
+    With packed weights (an :func:`~raft_msf.model.optimize` snapshot, float32) the gates and the
+    update are the ops :func:`~raft_msf.ops.gates.gru_gates_` and :func:`~raft_msf.ops.gates.gru_update_`,
+    one pass each on the convolutions' outputs. The parameters stay the six separate convs (the
+    released state-dict layout).
     """
 
     def __init__(self, hidden_dim: int = 128, input_dim: int = 256, context_dim: int = 0):
@@ -179,6 +183,11 @@ class SepConvGRU(nn.Module):
     def _pass(self, h: Tensor, motion: Tensor, p: GRUPass) -> Tensor:
         padding = (p.weight_q.shape[-2] // 2, p.weight_q.shape[-1] // 2)
         x = torch.cat([h, motion], dim=1)
+        if p.weight_zr.is_mkldnn and h.dtype == torch.float32 and not (
+                torch.is_grad_enabled() or self.training or torch.compiler.is_compiling()):
+            # the snapshot: the gates and the update as two in-place ops on the convolutions' outputs
+            zr = gru_gates_(self._conv(x, p.weight_zr, padding, p.context_zr), x, self.hidden_dim)
+            return gru_update_(self._conv(x, p.weight_q, padding, p.context_q), h, zr[:, :self.hidden_dim])
         # in place on the convolutions' fresh outputs (no new map per step; the same values)
         zr = self._conv(x, p.weight_zr, padding, p.context_zr).sigmoid_()
         z, r = zr.split(self.hidden_dim, dim=1)

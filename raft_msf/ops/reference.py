@@ -448,3 +448,17 @@ def instance_norm(x: Tensor, residual: Optional[Tensor] = None, eps: float = 1e-
         return y
     y = y + residual
     return torch.relu(y) if relu else y
+
+
+__all__ += ["gru_gates", "gru_update"]
+
+
+def gru_gates(zr: Tensor, x: Tensor, hidden: int) -> Tuple[Tensor, Tensor]:
+    """What ``gru_gates_`` writes: (sigmoid(zr), x with its first ``hidden`` channels times r = sigmoid(zr)[:, hidden:])."""
+    gates = torch.sigmoid(zr)
+    return gates, torch.cat([x[:, :hidden] * gates[:, hidden:], x[:, hidden:]], dim=1)
+
+
+def gru_update(q: Tensor, h: Tensor, z: Tensor) -> Tensor:
+    """What ``gru_update_`` writes into q: h + z * (tanh(q) - h) = (1 - z) h + z tanh(q)."""
+    return h + z * (torch.tanh(q) - h)

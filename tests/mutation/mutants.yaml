@@ -435,3 +435,15 @@ mutants:
     replacement: "        return out\n    return _ops.corr_lookup("
     tests: [tests/ops/test_corr_lookup.py]
     note: corr_lookup's reference path returns a contiguous map when channels-last was asked for
+  - id: snapshot_gru_update_takes_the_reset_gate
+    file: raft_msf/model/update.py
+    original: "return gru_update_(self._conv(x, p.weight_q, padding, p.context_q), h, zr[:, :self.hidden_dim])"
+    replacement: "return gru_update_(self._conv(x, p.weight_q, padding, p.context_q), h, zr[:, self.hidden_dim:])"
+    tests: [tests/model/test_packed.py, tests/model/test_frozen.py]
+    note: the snapshot's GRU updates its state with r instead of z
+  - id: gru_gates_reference_gates_the_motion
+    file: raft_msf/ops/reference.py
+    original: "return gates, torch.cat([x[:, :hidden] * gates[:, hidden:], x[:, hidden:]], dim=1)"
+    replacement: "return gates, x * torch.cat([gates[:, hidden:], gates[:, :x.shape[1] - hidden]], dim=1)"
+    tests: [tests/ops/test_gru_gates.py]
+    note: the reference multiplies the motion channels too

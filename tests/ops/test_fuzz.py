@@ -65,6 +65,7 @@ COVERAGE = {
     # convex upsampling (the private backward runs through the public op's autograd)
     "convex_upsample": "test_fuzz_convex_upsample", "_convex_upsample_backward": "test_fuzz_convex_upsample",
     "instance_norm_": "test_fuzz_instance_norm",
+    "gru_gates_": "test_fuzz_gru_gates", "gru_update_": "test_fuzz_gru_gates",
 }
 
 
@@ -700,6 +701,48 @@ def test_fuzz_instance_norm(data):
         dim = data.draw(st.integers(0, 3), label="wrong dim")
         with torch.no_grad(), pytest.raises(ValueError, match="residual must have the shape of x"):
             _ops.instance_norm_(x.clone(memory_format=torch.channels_last), _shrink(x, dim), eps, relu)
+
+
+@FUZZ
+@given(data=st.data())
+def test_fuzz_gru_gates(data):
+    g = _gen(data)
+    dtype = data.draw(st.sampled_from(DTYPES), label="dtype")
+    b, hidden = data.draw(st.integers(0, 2), label="b"), data.draw(st.integers(1, 40), label="hidden")
+    h, w = data.draw(st.integers(0, 4), label="h"), data.draw(st.integers(0, 9), label="w")
+    extra = data.draw(st.integers(0, 5), label="extra x channels")
+    cl = torch.channels_last
+    zr = _sprinkle(data, 5 * torch.randn(b, 2 * hidden, h, w, generator=g, dtype=dtype), "zr").contiguous(memory_format=cl)
+    x = torch.randn(b, hidden + extra, h, w, generator=g, dtype=dtype).contiguous(memory_format=cl)
+    q = _sprinkle(data, 3 * torch.randn(b, hidden, h, w, generator=g, dtype=dtype), "q").contiguous(memory_format=cl)
+    state = _layout(data, torch.randn(b, hidden, h, w, generator=g, dtype=dtype)).contiguous(memory_format=cl)
+    isa = data.draw(st.sampled_from(ops.supported_cpu_capabilities()), label="isa")
+
+    def run(threads=None):
+        a, y, c = zr.clone(memory_format=cl), x.clone(memory_format=cl), q.clone(memory_format=cl)
+        before = torch.get_num_threads()
+        try:
+            if threads:
+                torch.set_num_threads(threads)
+            with ops.cpu_capability_scope(isa), torch.no_grad():
+                ops.gru_gates_(a, y, hidden)
+                ops.gru_update_(c, state, a[:, :hidden])
+        finally:
+            torch.set_num_threads(before)
+        return a, y, c
+
+    out, single = run(), run(1)
+    for got, one, what in zip(out, single, ("zr", "x", "q")):
+        assert torch.equal(got.nan_to_num(1.5), one.nan_to_num(1.5)) and torch.equal(got.isnan(), one.isnan()), \
+            f"{what}: other bits on 1 thread"
+    want_zr, want_x = reference.gru_gates(zr.double(), x.double(), hidden)
+    want_q = reference.gru_update(q.double(), state.double(), want_zr[:, :hidden])
+    bound = 1e-6 if dtype == torch.float32 else 1e-12
+    for got, want, what in zip(out, (want_zr, want_x, want_q), ("zr", "x", "q")):
+        assert torch.equal(got.isnan(), want.isnan()), f"{what}: NaN in other places"
+        finite = ~want.isnan()
+        torch.testing.assert_close(got[finite].double(), want[finite], rtol=0, atol=bound * 4,
+                                   msg=lambda m: f"{what}: {m}")
 
 
 # ------------------------------------------------------------------------------------------------
