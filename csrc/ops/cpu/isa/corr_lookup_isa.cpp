@@ -170,18 +170,6 @@ inline Scratch carve(const LookupProblem& p, float* s) {
   return r;
 }
 
-// Lanes [0, n) from p (n == kLanes: a plain load).
-inline Vec load_lanes(const float* p, int n) { return n == kLanes ? Vec::loadu(p) : Vec::load(p, n); }
-
-// Writes lanes [0, n) to p (n == kLanes: a plain store).
-inline void store_lanes(float* p, int n, Vec v) {
-  if (n == kLanes) {
-    v.storeu(p);
-  } else {
-    v.store(p, n);
-  }
-}
-
 // First tap of the block of kLanes taps that starts at a (a = 0, kLanes, ...; a < K): the last
 // block is moved back to end at tap K - 1, overlapping the one before. 0 when K < kLanes.
 inline int64_t block_start(int64_t a, int64_t K) { return min64(a, max64(0, K - kLanes)); }

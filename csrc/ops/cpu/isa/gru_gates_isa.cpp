@@ -17,13 +17,6 @@ namespace {
 constexpr int kLanes = Vec::kLanes;
 
 inline int lanes(int64_t c0, int64_t n) { return static_cast<int>(n - c0 < kLanes ? n - c0 : kLanes); }
-inline Vec load(const float* p, int n) { return n == kLanes ? Vec::loadu(p) : Vec::load(p, n); }
-inline void store(Vec v, float* p, int n) {
-  if (n == kLanes)
-    v.storeu(p);
-  else
-    v.store(p, n);
-}
 inline Vec sigmoid(Vec x) { return Vec::set1(1.f) / (Vec::set1(1.f) + vexp(Vec::zero() - x)); }
 }  // namespace
 
@@ -34,13 +27,13 @@ void gru_gates_rows(float* zr, float* x, int64_t x_stride, int64_t hidden, int64
     float* xh = x + p * x_stride;
     for (int64_t c0 = 0; c0 < hidden; c0 += kLanes) {  // z
       const int n = lanes(c0, hidden);
-      store(sigmoid(load(g + c0, n)), g + c0, n);
+      store_lanes(g + c0, n, sigmoid(load_lanes(g + c0, n)));
     }
     for (int64_t c0 = 0; c0 < hidden; c0 += kLanes) {  // r, and x's hidden part times r
       const int n = lanes(c0, hidden);
-      const Vec r = sigmoid(load(g + hidden + c0, n));
-      store(r, g + hidden + c0, n);
-      store(load(xh + c0, n) * r, xh + c0, n);
+      const Vec r = sigmoid(load_lanes(g + hidden + c0, n));
+      store_lanes(g + hidden + c0, n, r);
+      store_lanes(xh + c0, n, load_lanes(xh + c0, n) * r);
     }
   }
 }
@@ -53,9 +46,9 @@ void gru_update_rows(float* q, const float* h, int64_t h_stride, const float* z,
     const float* zp = z + p * z_stride;
     for (int64_t c0 = 0; c0 < hidden; c0 += kLanes) {
       const int n = lanes(c0, hidden);
-      const Vec t = Vec::set1(2.f) * sigmoid(Vec::set1(2.f) * load(qp + c0, n)) - Vec::set1(1.f);  // tanh
-      const Vec hv = load(hp + c0, n);
-      store(fmadd(load(zp + c0, n), t - hv, hv), qp + c0, n);  // h + z (t - h)
+      const Vec t = Vec::set1(2.f) * sigmoid(Vec::set1(2.f) * load_lanes(qp + c0, n)) - Vec::set1(1.f);  // tanh
+      const Vec hv = load_lanes(hp + c0, n);
+      store_lanes(qp + c0, n, fmadd(load_lanes(zp + c0, n), t - hv, hv));  // h + z (t - h)
     }
   }
 }

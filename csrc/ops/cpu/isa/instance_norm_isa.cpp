@@ -18,15 +18,6 @@ constexpr int kLanes = Vec::kLanes;
 
 // ReLU that keeps NaN: vmax returns its second operand where either lane is NaN.
 inline Vec relu(Vec v) { return vmax(Vec::zero(), v); }
-
-// Lanes [0, n) of p (n == kLanes: a full-width load); the others 0.
-inline Vec load(const float* p, int n) { return n == kLanes ? Vec::loadu(p) : Vec::load(p, n); }
-inline void store(Vec v, float* p, int n) {
-  if (n == kLanes)
-    v.storeu(p);
-  else
-    v.store(p, n);
-}
 }  // namespace
 
 void instance_norm_sums(const float* x, const float* shift, int64_t channels, int64_t pixels, float* s1,
@@ -34,11 +25,11 @@ void instance_norm_sums(const float* x, const float* shift, int64_t channels, in
   // Channel block outer, pixels inner: the accumulators stay in registers, the chunk's rows in cache.
   for (int64_t c0 = 0; c0 < channels; c0 += kLanes) {
     const int n = static_cast<int>(channels - c0 < kLanes ? channels - c0 : kLanes);
-    const Vec s = Vec::load(shift + c0, n);
+    const Vec s = load_lanes(shift + c0, n);
     Vec a1 = Vec::zero(), a2 = Vec::zero();
     const float* p = x + c0;
     for (int64_t i = 0; i < pixels; ++i, p += channels) {
-      const Vec d = load(p, n) - s;
+      const Vec d = load_lanes(p, n) - s;
       a1 = a1 + d;
       a2 = fmadd(d, d, a2);  // fused on AVX2 / AVX-512, a multiply and an add in the baseline copy
     }
@@ -54,13 +45,13 @@ void instance_norm_apply(float* x, const float* residual, const float* shift, co
     const float* res = residual ? residual + i * channels : nullptr;
     for (int64_t c0 = 0; c0 < channels; c0 += kLanes) {
       const int n = static_cast<int>(channels - c0 < kLanes ? channels - c0 : kLanes);
-      Vec y = ((load(row + c0, n) - load(shift + c0, n)) - load(offset + c0, n)) * load(rstd + c0, n);
+      Vec y = ((load_lanes(row + c0, n) - load_lanes(shift + c0, n)) - load_lanes(offset + c0, n)) * load_lanes(rstd + c0, n);
       if (relu_on) y = relu(y);
       if (res) {
-        y = y + load(res + c0, n);
+        y = y + load_lanes(res + c0, n);
         if (relu_on) y = relu(y);
       }
-      store(y, row + c0, n);
+      store_lanes(row + c0, n, y);
     }
   }
 }

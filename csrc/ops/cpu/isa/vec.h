@@ -307,6 +307,19 @@ struct Vec {
 
 #endif
 
+// Lanes [0, n) of p, the others 0 (n <= kLanes); n == kLanes is a plain full-width load (AVX2's
+// masked moves are microcoded on AMD Zen, many times a plain one).
+inline Vec load_lanes(const float* p, int n) { return n == Vec::kLanes ? Vec::loadu(p) : Vec::load(p, n); }
+
+// Writes lanes [0, n) of v to p (n == kLanes: a plain store).
+inline void store_lanes(float* p, int n, Vec v) {
+  if (n == Vec::kLanes) {
+    v.storeu(p);
+  } else {
+    v.store(p, n);
+  }
+}
+
 // e^x lane-wise (Cephes' expf scheme: x = n ln2 + r with |r| <= ln2 / 2, a degree-7 polynomial
 // for e^r, then 2^n from the exponent bits); within 2 ulp of e^x where it is a normal float.
 // Like libm's expf it underflows gradually (2^n applied as two factors, so results below
