@@ -36,7 +36,7 @@ from torch.nn.utils.weight_norm import WeightNorm
 from .bf16 import Bf16Stage, cpu_has_native_bf16
 from .encoder import BasicEncoder, fold_batch_norms
 from .fused_encoder import FusedEncoder
-from .packed import pack_convolutions, packing_available
+from .packed import pack_convolutions
 from .raft_msf import RAFTMSF, SceneFlowOutput
 from .update import UpdateBlock, pack_update_block
 
@@ -73,7 +73,7 @@ def _float32_stage(module: nn.Module) -> nn.Module:
     AMD EPYC, benchmarks/README.md)."""
     if isinstance(module, BasicEncoder):
         folded = fold_batch_norms(module)
-        if packing_available() and FusedEncoder.supports(folded):
+        if FusedEncoder.supports(folded):
             return FusedEncoder(folded)
         return copy.deepcopy(folded) if folded is module else folded
     if isinstance(module, UpdateBlock):

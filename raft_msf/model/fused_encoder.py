@@ -27,6 +27,7 @@ from torch import Tensor, nn
 
 from ..ops.normalization import instance_norm_
 from .encoder import BasicEncoder, InstanceNorm2d, ResidualBlock
+from .packed import packing_available
 
 __all__ = ["FusedEncoder"]
 
@@ -79,8 +80,9 @@ class FusedEncoder(nn.Module):
 
     @staticmethod
     def supports(encoder: nn.Module) -> bool:
-        """True for an eval-mode float32 CPU BasicEncoder this class can run (see Args)."""
-        if type(encoder) is not BasicEncoder or encoder.training:
+        """True for an eval-mode float32 CPU BasicEncoder this class can run (see Args), on a torch
+        build whose oneDNN ops work (:func:`~raft_msf.model.packed.packing_available`)."""
+        if type(encoder) is not BasicEncoder or encoder.training or not packing_available():
             return False
         blocks = [b for layer in (encoder.layer1, encoder.layer2, encoder.layer3) for b in layer]
         if not all(type(b) is ResidualBlock for b in blocks):

@@ -128,7 +128,6 @@ def packable(conv: nn.Module) -> bool:
             and conv.weight.dtype == torch.float32 and conv.weight.device.type == "cpu")
 
 
-
 class PackedConv2d(nn.Module):
     """Inference-only copy of a float32 CPU :class:`torch.nn.Conv2d` with its weight packed for oneDNN.
 
@@ -187,6 +186,9 @@ class PackedConv2d(nn.Module):
         return state
 
     def __setstate__(self, state) -> None:
+        state.setdefault("post_op", "none")  # a copy pickled before post-ops and padding existed
+        state.setdefault("post_op_scalars", [])
+        state.setdefault("pad_outputs", 0)
         super().__setstate__(state)
         self._pack()
 

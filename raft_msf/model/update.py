@@ -59,7 +59,7 @@ class MotionEncoder(nn.Module):
     def forward(self, corr: Tensor, flow: Tensor, disp: Tensor, sf: Tensor) -> Tensor:
         features = torch.cat([self.corr(corr), self.flow(flow), self.disp(disp), self.sf(sf)], dim=1)
         motion = self.relu(self.conv(features))
-        if motion.shape[1] == self.conv.out_channels + STATE_CHANNELS:
+        if getattr(self.conv, "pad_outputs", 0) == STATE_CHANNELS:
             # the snapshot's output convolution (pack_update_block) left its last channels (zeros) for the states
             motion[:, -STATE_CHANNELS:] = torch.cat([flow, disp, sf], dim=1)
             return motion

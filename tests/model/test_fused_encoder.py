@@ -101,3 +101,8 @@ def test_errors():
         fused(torch.rand(1, 3, 8, 8, dtype=torch.float64))
     with pytest.raises(RuntimeError, match="FusedEncoder is inference-only"):
         fused(torch.rand(1, 3, 8, 8, requires_grad=True))
+
+
+def test_not_supported_without_onednn(monkeypatch):
+    monkeypatch.setattr(torch.backends.mkldnn, "enabled", False)
+    assert not FusedEncoder.supports(encoder("instance"))

@@ -274,3 +274,15 @@ def test_pack_update_block_writes_the_states_into_the_motion_convs_padding():
     assert got.shape == want.shape == (2, 16, 7, 9) and got.is_contiguous(memory_format=torch.channels_last)
     torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
     assert torch.equal(got[:, -STATE_CHANNELS:], torch.cat([flow, disp, sf], dim=1))
+
+
+def test_a_packed_conv_pickled_before_post_ops_loads():
+    packed = PackedConv2d(nn.Conv2d(4, 6, 3, padding=1))
+    state = packed.__getstate__()
+    for name in ("post_op", "post_op_scalars", "pad_outputs"):
+        del state[name]
+    old = PackedConv2d.__new__(PackedConv2d)
+    old.__setstate__(state)
+    x = torch.randn(1, 4, 9, 9)
+    with torch.no_grad():
+        assert old.post_op == "none" and old.pad_outputs == 0 and torch.equal(old(x), packed(x))
