@@ -142,7 +142,8 @@ class PackedConv2d(nn.Module):
             post-op (``activation(conv(x))`` in one pass).
         pad_outputs: output channels appended after conv's, all zero (zero weights and bias in
             the packed weight): room a caller fills in place instead of concatenating, and a
-            width oneDNN tiles whole (122 + 6 channels ran 4 % faster than 122 alone).
+            width oneDNN tiles whole (384 -> 122 + 6 channels at 32x104 ran 5.37 against 5.58 ms for
+            122 alone; AMD EPYC Zen 5, 2 threads, a development script; benchmarks/README.md).
 
     Shape:
         - Input: (B, C_in, H, W), any memory format.

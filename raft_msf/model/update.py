@@ -297,7 +297,8 @@ def pack_update_block(block: UpdateBlock) -> UpdateBlock:
     :func:`~raft_msf.model.packed.pack_convolutions` of it, and the motion encoder's output
     convolution packed with its ReLU as post-op and ``STATE_CHANNELS`` zero output channels
     appended, into which the encoder writes the raw states instead of concatenating them (the
-    same values; the 128-channel convolution also ran faster than the 122-channel one). Without
+    same values; the 128-channel convolution also ran faster than the 122-channel one on the AMD
+    EPYC Zen 5: :class:`~raft_msf.model.packed.PackedConv2d`). Without
     oneDNN packing, the copy as :func:`pack_convolutions` makes it.
     """
     packed = copy.deepcopy(block)

@@ -398,6 +398,14 @@ class TestCorrLookupChannelsLast:
             torch.library.opcheck(torch.ops.raft_msf.corr_lookup.default,
                                   ([t.detach().clone().requires_grad_() for t in pyramid], coords.clone(), 2, flag))
 
+    def test_gradcheck(self):
+        torch.manual_seed(0)
+        _, _, pyramid, _ = _setup(b=1, c=2, h1=2, w1=3, h2=4, w2=5, levels=2, dtype=torch.float64)
+        coords = pixel_grid(1, 2, 3, torch.float64) + 0.3 + 0.4 * torch.rand(1, 2, 2, 3, dtype=torch.float64)
+        leaves = [t.clone().requires_grad_() for t in (*pyramid, coords)]
+        assert torch.autograd.gradcheck(lambda l0, l1, c: corr_lookup([l0, l1], c, 1, channels_last=True), leaves,
+                                        eps=1e-6, atol=1e-6)
+
     @pytest.mark.parametrize("mode", [True, "per_lookup", False])
     @pytest.mark.parametrize("grad", [False, True])
     def test_blocks_take_the_flag(self, mode, grad):

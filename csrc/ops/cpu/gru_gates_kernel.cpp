@@ -4,13 +4,13 @@
 // isa/gru_gates_isa.h in the copy of the active ISA, float64 the scalar loops below.
 #include <ATen/ATen.h>
 #include <ATen/Parallel.h>
-#include <ATen/core/dispatch/Dispatcher.h>
 #include <torch/library.h>
 
 #include <algorithm>
 #include <cmath>
 
 #include "checks.h"
+#include "inference_only.h"
 #include "isa/cpu_capability.h"
 #include "isa/gru_gates_isa.h"
 
@@ -147,26 +147,12 @@ void gru_update_cpu(const at::Tensor& q, const at::Tensor& h, const at::Tensor& 
   });
 }
 
-// No gradient formulas: with grad mode on, a tensor that requires grad is refused (else autograd
-// would pass the ops by silently); otherwise the mutated tensors' versions are bumped and the
-// call goes on to the backend kernel.
-void refuse_grad(std::initializer_list<const at::Tensor*> tensors, const char* op) {
-  if (!at::GradMode::is_enabled()) return;
-  for (const at::Tensor* t : tensors)
-    TORCH_CHECK(!t->requires_grad(), op, " is inference-only (no gradient): call it under torch.no_grad()");
-}
-
 void gru_gates_autograd(const at::Tensor& zr, const at::Tensor& x, int64_t hidden) {
   refuse_grad({&zr, &x}, "gru_gates_");
   static const auto op = c10::Dispatcher::singleton()
                              .findSchemaOrThrow("raft_msf::gru_gates_", "")
                              .typed<void(const at::Tensor&, const at::Tensor&, int64_t)>();
-  {
-    at::AutoDispatchBelowADInplaceOrView guard;
-    op.call(zr, x, hidden);
-  }
-  zr.unsafeGetTensorImpl()->bump_version();
-  x.unsafeGetTensorImpl()->bump_version();
+  call_in_place_below_autograd({&zr, &x}, [&] { op.call(zr, x, hidden); });
 }
 
 void gru_update_autograd(const at::Tensor& q, const at::Tensor& h, const at::Tensor& z) {
@@ -174,11 +160,7 @@ void gru_update_autograd(const at::Tensor& q, const at::Tensor& h, const at::Ten
   static const auto op = c10::Dispatcher::singleton()
                              .findSchemaOrThrow("raft_msf::gru_update_", "")
                              .typed<void(const at::Tensor&, const at::Tensor&, const at::Tensor&)>();
-  {
-    at::AutoDispatchBelowADInplaceOrView guard;
-    op.call(q, h, z);
-  }
-  q.unsafeGetTensorImpl()->bump_version();
+  call_in_place_below_autograd({&q}, [&] { op.call(q, h, z); });
 }
 
 }  // namespace

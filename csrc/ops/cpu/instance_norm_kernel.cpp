@@ -4,12 +4,12 @@
 // sums and sums of squares about a shift (the image's first pixel), in float32 within the chunk;
 // the chunks' sums are then added in order in float64 per image and channel, giving the mean's
 // offset from the shift and 1 / sqrt(var + eps); (2) per pixel, ((x - shift) - offset) * rstd,
-// the ReLU and the residual add, written back into x. A chunk's sum does not depend on which thread takes it and the chunks are added in a
-// fixed order, so the result is the same on any thread count. float32 runs the vectorised passes
-// of isa/instance_norm_isa.h in the copy of the active ISA, float64 the scalar loops below.
+// the ReLU and the residual add, written back into x. A chunk's sum does not depend on which
+// thread takes it and the chunks are added in a fixed order, so the result is the same on any
+// thread count. float32 runs the vectorised passes of isa/instance_norm_isa.h in the copy of the
+// active ISA, float64 the scalar loops below. No gradient (inference_only.h).
 #include <ATen/ATen.h>
 #include <ATen/Parallel.h>
-#include <ATen/core/dispatch/Dispatcher.h>
 #include <torch/library.h>
 
 #include <algorithm>
@@ -17,6 +17,7 @@
 #include <vector>
 
 #include "checks.h"
+#include "inference_only.h"
 #include "isa/cpu_capability.h"
 #include "isa/instance_norm_isa.h"
 
@@ -173,21 +174,13 @@ void instance_norm_cpu(const at::Tensor& x, const c10::optional<at::Tensor>& res
     instance_norm_impl<double>(x, residual.defined() ? residual.const_data_ptr<double>() : nullptr, eps, relu);
 }
 
-// The op has no gradient formula: with grad mode on, a tensor that requires grad is refused
-// (without this kernel autograd would pass the op by and give wrong gradients silently). Otherwise
-// x's version is bumped, as for any in-place op, and the call goes on to the backend kernel.
 void instance_norm_autograd(const at::Tensor& x, const c10::optional<at::Tensor>& residual, double eps, bool relu) {
-  TORCH_CHECK(!(at::GradMode::is_enabled() && (x.requires_grad() || (residual.has_value() && residual->requires_grad()))),
-              "instance_norm_ is inference-only (no gradient): call it under torch.no_grad(), or use "
-              "raft_msf.ops.reference.instance_norm");
+  refuse_grad({&x}, "instance_norm_");
+  if (residual.has_value()) refuse_grad({&*residual}, "instance_norm_");
   static const auto op = c10::Dispatcher::singleton()
                              .findSchemaOrThrow("raft_msf::instance_norm_", "")
                              .typed<void(const at::Tensor&, const c10::optional<at::Tensor>&, double, bool)>();
-  {
-    at::AutoDispatchBelowADInplaceOrView guard;
-    op.call(x, residual, eps, relu);
-  }
-  x.unsafeGetTensorImpl()->bump_version();
+  call_in_place_below_autograd({&x}, [&] { op.call(x, residual, eps, relu); });
 }
 
 }  // namespace
