@@ -316,7 +316,9 @@ def _interleaved_case(args: Dict, queue) -> None:
             vs_onnx[path] = {"ratio_per_round": per_round, "speedup": round(statistics.median(per_round), 3)}
     queue.put({
         "size": [h, w], "iters": args["iters"], "interleaved_rounds": args["interleave"],
-        "times_s": {p: [round(t, 4) for t in v] for p, v in times.items()},
+        # to the microsecond: the per-round ratios above, recomputed from these, agree to 1e-4 even
+        # for --quick's 10-50 ms calls (at 0.1 ms they were off by up to 2e-3)
+        "times_s": {p: [round(t, 6) for t in v] for p, v in times.items()},
         "median_s": {p: round(statistics.median(v), 4) for p, v in times.items()},
         "ratio_per_round": ratios,
         "speedup_vs_release": {p: round(statistics.median(v), 3) for p, v in ratios.items()},
