@@ -20,9 +20,11 @@ Method:
     ``correlation_ms`` = pyramid + lookups. Profiling adds some overhead, so use the shares,
     and the un-profiled median for the total.
   * Paths: "kernel" is the plain RAFTMSF in eval mode (float32, C++ kernels for CPU tensors, the
-    fused GRU); "snapshot" its frozen inference snapshot ``raft_msf.model.optimize(model)`` (folded
+    fused GRU); "snapshot" its frozen inference snapshot ``raft_msf.model.optimize(model, image_size=(H, W))`` (folded
     batch norms, oneDNN-packed 1/8-resolution stages, channels-last encoders image by image) and
     "snapshot_final" the same with ``final_only=True``: what ``predict`` / ``raft-msf infer`` run;
+    "snapshot_unsized_final" that without ``image_size`` (weights packed in oneDNN's default
+    blocking, reordered on every call where its convolution picks another);
     "bf16" the snapshot of the same weights with ``mixed_precision=True`` (bf16 channels-last stages
     on CPUs with AMX-BF16 / AVX512-BF16, raft_msf.model.bf16; elsewhere the model's bf16 autocast); "release" the release's
     formulation (benchmarks/release.py: RAFT's grid_sample CorrBlock, pure-torch warps, RAFT's
@@ -41,7 +43,9 @@ Method:
     per size, in the same process: ``onnx.export_s``) in ONNX Runtime / OpenVINO (CPU, float32,
     as many threads as torch): the final iteration only, so their like-for-like baseline is
     "final" (``vs_final``: a ratio per round, final's time over theirs); with ``snapshot_final`` among
-    the paths, ``snapshot_final_vs_onnx`` holds what ``predict`` runs against each runtime likewise.
+    the paths, ``snapshot_final_vs_onnx`` holds what ``predict`` runs against each runtime likewise,
+    and ``snapshot_vs_plain`` the snapshots against the plain model (and, as
+    ``snapshot_final_vs_unsized``, the sized snapshot against ``snapshot_unsized_final``).
     ``registered_ops`` lists the torch.ops.raft_msf operators found.
   * Floors (issue 29; ``--no-floor`` skips them): after the timings, one more process per size counts
     the FLOPs of each computation the paths run (raft_msf's pure-torch formulation, every iteration
@@ -100,9 +104,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 #: difference, relative to the mean flow magnitude (float32 reassociation over 10 updates).
 KERNEL_CHECK_RTOL = 1e-3
 #: Paths that run the frozen snapshot raft_msf.model.optimize(model) ("bf16": of the mixed-precision model).
-SNAPSHOT_PATHS = ("snapshot", "snapshot_final", "bf16")
+SNAPSHOT_PATHS = ("snapshot", "snapshot_final", "snapshot_unsized_final", "bf16")
 #: Paths that upsample the final iteration only.
-FINAL_ONLY_PATHS = ("final", "release_final", "snapshot_final")
+FINAL_ONLY_PATHS = ("final", "release_final", "snapshot_final", "snapshot_unsized_final")
 #: Paths that run the exported ONNX graph (raft_msf.export), each named by its runtime (raft_msf.export.RUNTIMES).
 ONNX_PATHS = ("onnxruntime", "openvino")
 #: The eager path that computes what the ONNX graph computes (the final iteration only).
@@ -149,8 +153,8 @@ def _case(args: Dict, queue) -> None:
     else:
         mode = raft_msf.ops.reference_mode(args["path"] == "reference")
     run = torch.compile(model, fullgraph=True) if args["path"] == "compiled" else model
-    if args["path"] in SNAPSHOT_PATHS:
-        run = optimize(model)
+    if args["path"] in SNAPSHOT_PATHS:  # as predict() makes it, packed for the size (but the unsized path)
+        run = optimize(model, image_size=None if args["path"] == "snapshot_unsized_final" else (h, w))
 
     def call(module=run, final_only=args["path"] in FINAL_ONLY_PATHS):
         with torch.no_grad() if args["path"] == "compiled" else torch.inference_mode():
@@ -243,11 +247,13 @@ def _interleaved_case(args: Dict, queue) -> None:
         mixed = RAFTMSF.from_config(RAFTMSFConfig.from_dict({**cfg.to_dict(), "mixed_precision": True})).eval()
         mixed.load_state_dict(model.state_dict())
         models["bf16"] = optimize(mixed)
-    if any(path in args["paths"] for path in ("snapshot", "snapshot_final")):
-        models["snapshot"] = models["snapshot_final"] = optimize(model)
+    h, w = args["size"]
+    if any(path in args["paths"] for path in ("snapshot", "snapshot_final")):  # as predict() makes it
+        models["snapshot"] = models["snapshot_final"] = optimize(model, image_size=(h, w))
+    if "snapshot_unsized_final" in args["paths"]:
+        models["snapshot_unsized_final"] = optimize(model)
     if "compiled" in args["paths"]:
         models["compiled"] = torch.compile(model, fullgraph=True)
-    h, w = args["size"]
     img1, img2, K = _inputs(h, w)
     modes = {"release": release_formulation, "release_final": release_formulation,
              "reference": lambda: raft_msf.ops.reference_mode(True)}
@@ -299,10 +305,11 @@ def _interleaved_case(args: Dict, queue) -> None:
         per_round = [round(r / t, 3) for r, t in zip(times["release_final"], times["final"])]
         like_for_like = {"ratio_per_round": per_round, "speedup": round(statistics.median(per_round), 3)}
     vs_plain = {}  # the snapshot vs the plain model, the same computation (per-round ratios)
-    for snap, plain in (("snapshot", "kernel"), ("snapshot_final", "final")):
+    for snap, plain in (("snapshot", "kernel"), ("snapshot_final", "final"), ("snapshot_final", "snapshot_unsized_final")):
         if snap in times and plain in times:
             per_round = [round(p / t, 3) for p, t in zip(times[plain], times[snap])]
-            vs_plain[snap] = {"vs": plain, "ratio_per_round": per_round, "speedup": round(statistics.median(per_round), 3)}
+            key = snap if plain != "snapshot_unsized_final" else "snapshot_final_vs_unsized"
+            vs_plain[key] = {"vs": plain, "ratio_per_round": per_round, "speedup": round(statistics.median(per_round), 3)}
     vs_final = None  # the ONNX paths vs the eager call of the same computation
     if ONNX_BASELINE in times and onnx_paths:
         vs_final = {}
@@ -399,7 +406,7 @@ def _floor_case(args: Dict, queue) -> None:
     if "snapshot_final" in args["paths"]:  # where predict()'s time goes (the floor's "why")
         from raft_msf.model import optimize
 
-        snapshot = optimize(model)
+        snapshot = optimize(model, image_size=(h, w))
         split = compute_floor.time_split(lambda: snapshot(img1, img2, K, iters=args["iters"], final_only=True),
                                          floors["raft_msf_final"]["flops"]["by_op"].get("convolution", 0.0))
     queue.put({"size": [h, w], "threads": torch.get_num_threads(), "floors": floors, "split": split})
@@ -634,6 +641,9 @@ def _main_interleaved(args, sizes) -> int:
                   f"median {entry['speedup']:.2f}x over {args.interleave} interleaved rounds {entry['ratio_per_round']}  "
                   f"(median {r['median_s'][path]:.3f} s vs {r['median_s'][ONNX_BASELINE]:.3f} s; "
                   f"export {r['onnx']['export_s']} s, {r['onnx']['versions'][path]})", flush=True)
+        for snap, entry in (r["snapshot_vs_plain"] or {}).items():
+            print(f"{size[0]}x{size[1]} {entry['vs']} -> {snap}: median {entry['speedup']:.2f}x over "
+                  f"{args.interleave} interleaved rounds {entry['ratio_per_round']}", flush=True)
         for path, entry in (r["snapshot_final_vs_onnx"] or {}).items():
             ratios.append({"size": list(size), "path": "snapshot_final", "baseline": path,
                            "speedup": entry["speedup"], "per_round": entry["ratio_per_round"]})

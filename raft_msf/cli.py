@@ -127,15 +127,16 @@ def _image_pairs(inputs: List[str]) -> List[tuple]:
     return list(zip(frames[:-1], frames[1:]))
 
 
-def _compiled_if(model, compile_model: bool):
+def _compiled_if(model, compile_model: bool, image_size, batch_size: int = 1):
     """The model as inference runs it, in eval mode: ``torch.compile(model)`` (inductor, default
     options: its freezing option gave wrong flow, benchmarks/README.md) when asked (the first call
-    per input size compiles), else its frozen snapshot :func:`raft_msf.model.optimize` (made once)."""
+    per input size compiles), else its frozen snapshot :func:`raft_msf.model.optimize` (made once,
+    packed for the network input ``image_size`` and ``batch_size``)."""
     model.eval()
     if not compile_model:
         from .model import optimize
 
-        return optimize(model)
+        return optimize(model, image_size=image_size, batch_size=batch_size)
     import torch
 
     return torch.compile(model)
@@ -154,7 +155,7 @@ def cmd_infer(args: argparse.Namespace) -> int:
     _set_threads(args.threads)
     pairs = _image_pairs(args.inputs)
     model, trained = _load_model(args.weights, args.model_config, args.device)
-    model = _compiled_if(model, args.compile)
+    model = _compiled_if(model, args.compile, tuple(args.size), 2 if args.flip_pp else 1)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     K = None
@@ -251,7 +252,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
                              error_map_indices=args.error_map_frames, **common)
         return 0
     model, trained = _load_model(args.weights, args.model_config, args.device)
-    model = _compiled_if(model, args.compile)
+    model = _compiled_if(model, args.compile, tuple(args.size), 2)  # both directions in one batch
     kwargs = dict(size=tuple(args.size), iters=args.iters, flip_postprocess=not args.no_flip, device=args.device,
                   flip_convention=args.flip_convention, **common)
     if args.dataset == "kitti2015":

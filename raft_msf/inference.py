@@ -211,7 +211,7 @@ def predict(
     was_training = model.training
     model.eval()
     try:
-        net = as_inference_model(model)
+        net = as_inference_model(model, net_size, 2 * b if flip_postprocess else b)  # packed for this call's shape
         with torch.inference_mode():
             x1n = _resize(x1.to(device), net_size)
             x2n = _resize(x2.to(device), net_size)

@@ -459,7 +459,8 @@ def evaluate_kitti2015(
         model.to(device).eval()
     start = time.perf_counter()
     try:
-        net = as_inference_model(model)  # a fresh snapshot of the model as it is now
+        # a fresh snapshot of the model as it is now, packed for the network size (both directions in one batch)
+        net = as_inference_model(model, size, 2 if bidirectional else 1)
         metrics, _, maps = _score_loop(
             dataset,
             lambda s: predict_kitti_outputs(
@@ -742,7 +743,7 @@ def evaluate_eigen(
     rows: List[Dict[str, Any]] = []
     start = time.perf_counter()
     try:
-        net = as_inference_model(model)  # a fresh snapshot of the model as it is now
+        net = as_inference_model(model, size)  # a fresh snapshot of the model as it is now
         for rel in _progress(entries, len(entries), "Eigen", progress):
             p1 = _find_image(root / rel)
             if p1 is None:

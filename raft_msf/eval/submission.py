@@ -111,7 +111,8 @@ def write_submission(
     if isinstance(model, nn.Module):
         model.to(device).eval()
     try:
-        net = as_inference_model(model)  # a fresh snapshot of the model as it is now
+        # a fresh snapshot of the model as it is now, packed for the network size
+        net = as_inference_model(model, size, 2 if bidirectional else 1)
         for i in _progress(range(len(dataset)), len(dataset), "submission", progress):
             sample = dataset[i]
             pred = predict_kitti_outputs(

@@ -25,8 +25,9 @@ from __future__ import annotations
 import contextlib
 import copy
 import functools
+import operator
 import warnings
-from typing import Any, ContextManager, Dict, Optional, Tuple
+from typing import Any, ContextManager, Dict, Optional, Sequence, Tuple
 
 import torch
 from torch import Tensor, nn
@@ -37,7 +38,7 @@ from .bf16 import Bf16Stage, cpu_has_native_bf16
 from .encoder import BasicEncoder, fold_batch_norms
 from .fused_encoder import FusedEncoder
 from .packed import pack_convolutions
-from .raft_msf import RAFTMSF, SceneFlowOutput
+from .raft_msf import DOWNSAMPLE, RAFTMSF, SceneFlowOutput
 from .update import UpdateBlock, pack_update_block
 
 __all__ = ["InferenceModel", "optimize", "as_inference_model"]
@@ -64,21 +65,21 @@ def _run_channels_last(encoder, x: Tensor) -> Tensor:
     return parts[0] if len(parts) == 1 else torch.cat(parts, dim=0)
 
 
-def _float32_stage(module: nn.Module) -> nn.Module:
+def _float32_stage(module: nn.Module, grid: Optional[Tuple[int, int, int]]) -> nn.Module:
     """The float32 CPU copy of a stage: an encoder with its batch norms folded and, where oneDNN's
     ops work, its norms, activations and residual adds fused (:class:`FusedEncoder`); the
     1/8-resolution stages (disparity-init head, update block) with every convolution's weight
-    packed for oneDNN and their activations as its post-ops. The encoders' weights stay unpacked:
-    packed, they measured no faster (fnet alone 0.94x, cnet 1.02x, a whole 256x832 call 1.00x;
-    AMD EPYC, benchmarks/README.md)."""
+    packed for oneDNN (for the (B, h, w) ``grid`` when given) and their activations as its
+    post-ops. The encoders' weights stay unpacked: packed, they measured no faster (fnet alone
+    0.94x, cnet 1.02x, a whole 256x832 call 1.00x; AMD EPYC, benchmarks/README.md)."""
     if isinstance(module, BasicEncoder):
         folded = fold_batch_norms(module)
         if FusedEncoder.supports(folded):
             return FusedEncoder(folded)
         return copy.deepcopy(folded) if folded is module else folded
     if isinstance(module, UpdateBlock):
-        return pack_update_block(module)
-    return pack_convolutions(module)
+        return pack_update_block(module, grid)
+    return pack_convolutions(module, grid)
 
 
 def _check_hooks(model: nn.Module) -> None:
@@ -149,7 +150,7 @@ class InferenceModel(RAFTMSF):
 
     Args:
         model: the model to snapshot, in eval mode.
-        dtype: see :func:`optimize`.
+        dtype, image_size, batch_size: see :func:`optimize`.
 
     Attributes:
         precision: "float32" (packed stages on a CPU), "bfloat16" (bf16 stages, CPU) or "autocast"
@@ -157,11 +158,13 @@ class InferenceModel(RAFTMSF):
         device: the device the snapshot runs on (the original's).
     """
 
-    def __init__(self, model: RAFTMSF, dtype: Optional[torch.dtype] = None):
+    def __init__(self, model: RAFTMSF, dtype: Optional[torch.dtype] = None, *,
+                 image_size: Optional[Sequence[int]] = None, batch_size: int = 1):
         if not isinstance(model, RAFTMSF):
             raise TypeError(f"model must be a raft_msf.model.RAFTMSF, got {type(model).__name__}")
         if isinstance(model, InferenceModel):
             raise TypeError("model is already an InferenceModel snapshot; pass the original RAFTMSF")
+        grid = _grid(image_size, batch_size)
         # (a parametrization's own modules keep their training flag; the snapshot bakes them in)
         training = [name or "model" for name, m in model.named_modules()
                     if m.training and not isinstance(m, parametrize.ParametrizationList)
@@ -182,6 +185,8 @@ class InferenceModel(RAFTMSF):
         self.config = model.config
         self.precision = precision
         self.device = device
+        self.image_size = None if grid is None else (grid[1] * DOWNSAMPLE, grid[2] * DOWNSAMPLE)
+        self.batch_size = batch_size
         with torch.inference_mode(False), torch.no_grad():  # plain tensors: usable outside inference_mode too
             snapshot = _snapshot_copy(model)
             for name in STAGES:
@@ -189,7 +194,7 @@ class InferenceModel(RAFTMSF):
                 if precision == "bfloat16":
                     stage = Bf16Stage(stage)
                 elif precision == "float32" and device.type == "cpu":
-                    stage = _float32_stage(stage)
+                    stage = _float32_stage(stage, grid)
                 setattr(self, name, stage)
         self.train(False)
         self.requires_grad_(False)
@@ -251,10 +256,29 @@ class InferenceModel(RAFTMSF):
             return super().forward_bidirectional(img1, img2, K, K2, iters=iters, final_only=final_only)
 
     def extra_repr(self) -> str:
-        return f"precision={self.precision}, device={self.device}"
+        size = "" if self.image_size is None else f", image_size={self.image_size}, batch_size={self.batch_size}"
+        return f"precision={self.precision}, device={self.device}{size}"
 
 
-def optimize(model: RAFTMSF, dtype: Optional[torch.dtype] = None) -> InferenceModel:
+def _grid(image_size: Optional[Sequence[int]], batch_size: int) -> Optional[Tuple[int, int, int]]:
+    """The (B, h, w) 1/8-resolution grid of ``optimize``'s image_size and batch_size (None: no image_size)."""
+    if not isinstance(batch_size, int) or isinstance(batch_size, bool) or batch_size <= 0:
+        raise ValueError(f"batch_size must be a positive int, got {batch_size!r}")
+    if image_size is None:
+        return None
+    try:  # any two integers (numpy's too), not bools or floats
+        values = list(image_size)
+        size = [operator.index(v) for v in values if not isinstance(v, bool)]
+    except TypeError:
+        values, size = [], []
+    if len(values) != 2 or len(size) != 2 or not all(v > 0 and v % DOWNSAMPLE == 0 for v in size):
+        raise ValueError(f"image_size must be (height, width), positive multiples of {DOWNSAMPLE} (the network "
+                         f"input), got {image_size!r}")
+    return batch_size, size[0] // DOWNSAMPLE, size[1] // DOWNSAMPLE
+
+
+def optimize(model: RAFTMSF, dtype: Optional[torch.dtype] = None, *, image_size: Optional[Sequence[int]] = None,
+             batch_size: int = 1) -> InferenceModel:
     """A frozen inference snapshot of ``model``, converted for speed (see the module docstring).
 
     Call it after training or loading, and again after any change of ``model``: the snapshot
@@ -267,13 +291,21 @@ def optimize(model: RAFTMSF, dtype: Optional[torch.dtype] = None) -> InferenceMo
             matrix units, AMX-BF16 or AVX512-BF16, and that model's autocast elsewhere),
             ``torch.float32`` or ``torch.bfloat16`` (CPU only). A bf16 snapshot on a CPU without
             native bf16 units runs emulated, usually far slower than float32, and warns so.
+        image_size, batch_size: the (height, width) of the images and the batch the snapshot will
+            mostly run (float32 on a CPU): the 1/8-resolution stages' weights are packed in the
+            layout oneDNN picks for that size (:class:`~raft_msf.model.packed.PackedConv2d`). Any
+            size still runs, with the same outputs; where oneDNN picks another layout it reorders
+            such a weight on every call: 0.3-3.7 ms per call from 128x416 to 376x1248, but a 64x64
+            image without ``image_size`` took 93.5 against 23.1 ms (AMD EPYC Zen 5, 2 threads;
+            benchmarks/README.md). :func:`raft_msf.inference.predict` passes its network size.
+            Other precisions and devices ignore them.
 
     Returns:
         :class:`InferenceModel`, on the model's device.
 
     Raises:
         ValueError: the model is (partly) in training mode, has forward hooks, is not float32 on
-            one device, or ``dtype`` is not one of the above.
+            one device, or ``dtype``, ``image_size`` or ``batch_size`` is not one of the above.
 
     Example:
         >>> from raft_msf.model import RAFTMSF, optimize
@@ -283,12 +315,14 @@ def optimize(model: RAFTMSF, dtype: Optional[torch.dtype] = None) -> InferenceMo
         >>> fast(img, img, K, final_only=True).disp[-1].shape
         torch.Size([1, 1, 64, 128])
     """
-    return InferenceModel(model, dtype)
+    return InferenceModel(model, dtype, image_size=image_size, batch_size=batch_size)
 
 
-def as_inference_model(model: nn.Module) -> nn.Module:
-    """``optimize(model)`` for a plain :class:`RAFTMSF` (which must be in eval mode); anything else
-    as it is: an :class:`InferenceModel`, a ``torch.compile`` d model, a baseline predictor."""
+def as_inference_model(model: nn.Module, image_size: Optional[Sequence[int]] = None,
+                       batch_size: int = 1) -> nn.Module:
+    """``optimize(model, image_size=..., batch_size=...)`` for a plain :class:`RAFTMSF` (which must
+    be in eval mode); anything else as it is: an :class:`InferenceModel`, a ``torch.compile`` d
+    model, a baseline predictor."""
     if isinstance(model, RAFTMSF) and not isinstance(model, InferenceModel):
-        return optimize(model)
+        return optimize(model, image_size=image_size, batch_size=batch_size)
     return model

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import copy
 import functools
-from typing import Any, List, Optional, Tuple
+from typing import Any, List, Optional, Sequence, Tuple
 
 import torch
 import torch.nn.functional as F
@@ -54,6 +54,8 @@ def _packing_works() -> bool:
     try:
         with torch.no_grad():
             packed = ops._reorder_convolution_weight(w, [1, 1], [1, 1], [1, 1], 1)
+            # the shape hint PackedConv2d passes: the same weight, maybe another blocking
+            ops._reorder_convolution_weight(w, [1, 1], [1, 1], [1, 1], 1, [1, 3, 5, 6])
             want = F.conv2d(x, w, b, padding=1)
             got = ops._convolution_pointwise(x, packed, b, [1, 1], [1, 1], [1, 1], 1, "none", [], "")
             # the post-ops pack_convolutions uses
@@ -69,11 +71,28 @@ def packing_available() -> bool:
     return torch.backends.mkldnn.enabled and _packing_works()
 
 
-def pack_weight(weight: Tensor, padding: List[int]) -> Tensor:
+def check_input_size(input_size: Optional[Sequence[int]], in_channels: int, name: str = "input_size") -> Optional[List[int]]:
+    """``input_size`` as a list of four positive ints (B, C_in, H, W) with C_in = ``in_channels``; None stays None."""
+    if input_size is None:
+        return None
+    size = list(input_size) if isinstance(input_size, (tuple, list, torch.Size)) else None
+    if (size is None or len(size) != 4 or not all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in size)
+            or size[1] != in_channels):
+        raise ValueError(f"{name} must be (B, {in_channels}, H, W) with positive ints (the convolution's input), "
+                         f"got {input_size!r}")
+    return size
+
+
+def pack_weight(weight: Tensor, padding: List[int], input_size: Optional[Sequence[int]] = None) -> Tensor:
     """A float32 (C_out, C_in, kh, kw) convolution weight (stride 1, no dilation or groups) reordered
-    for oneDNN once: the ``weight`` of :func:`packed_conv2d`."""
+    for oneDNN once: the ``weight`` of :func:`packed_conv2d`.
+
+    ``input_size`` (B, C_in, H, W), the shape the weight will be applied to, packs it in the layout
+    oneDNN's convolution picks for that shape (see :class:`PackedConv2d`); None: oneDNN's default.
+    """
+    size = check_input_size(input_size, weight.shape[1])
     with torch.no_grad():
-        return _ops()._reorder_convolution_weight(weight, padding, [1, 1], [1, 1], 1)
+        return _ops()._reorder_convolution_weight(weight, padding, [1, 1], [1, 1], 1, size)
 
 
 @functools.lru_cache(maxsize=None)
@@ -144,18 +163,29 @@ class PackedConv2d(nn.Module):
             the packed weight): room a caller fills in place instead of concatenating, and a
             width oneDNN tiles whole (384 -> 122 + 6 channels at 32x104 ran 5.37 against 5.58 ms for
             122 alone; AMD EPYC Zen 5, 2 threads, a development script; benchmarks/README.md).
+        input_size: (B, C_in, H, W), the input shape the copy is for: the weight is packed in the
+            blocking oneDNN picks for that shape. None: oneDNN's default blocking, which its
+            convolution may not pick for the shape it gets; then oneDNN reorders the packed weight
+            again on every call (the same values and bits: the convolution is the one it picks
+            either way). That reorder is the cost of a shape other than ``input_size``: 0.02-0.05 ms
+            per convolution and call at a 32x104 map, but 6.5 ms for a 256 -> 192 3x3 one at 8x8
+            against a 0.09 ms convolution (AMD EPYC Zen 5, 2 threads, ``ONEDNN_VERBOSE=1``;
+            benchmarks/README.md).
 
     Shape:
         - Input: (B, C_in, H, W), any memory format.
         - Output: (B, C_out + pad_outputs, H_out, W_out), ``conv``'s channels first, channels-last.
     """
 
-    def __init__(self, conv: nn.Conv2d, activation: Optional[nn.Module] = None, pad_outputs: int = 0):
+    def __init__(self, conv: nn.Conv2d, activation: Optional[nn.Module] = None, pad_outputs: int = 0,
+                 input_size: Optional[Sequence[int]] = None):
         super().__init__()
         if not packable(conv):
             raise ValueError(f"conv must be a float32 CPU nn.Conv2d with numeric zero padding, got {conv!r}")
         if not isinstance(pad_outputs, int) or isinstance(pad_outputs, bool) or pad_outputs < 0:
             raise ValueError(f"pad_outputs must be an integer >= 0, got {pad_outputs!r}")
+        size = check_input_size(input_size, conv.in_channels)
+        self.input_size = None if size is None else tuple(size)
         self.post_op, self.post_op_scalars = _post_op(activation)
         self.pad_outputs = pad_outputs
         self.in_channels, self.out_channels = conv.in_channels, conv.out_channels
@@ -174,7 +204,8 @@ class PackedConv2d(nn.Module):
                 bias = self.bias if self.bias is not None else weight.new_zeros(self.out_channels)
                 self.packed_bias = F.pad(bias, (0, self.pad_outputs))
             self.packed_weight = _ops()._reorder_convolution_weight(
-                weight, self._list(self.padding), self._list(self.stride), self._list(self.dilation), self.groups)
+                weight, self._list(self.padding), self._list(self.stride), self._list(self.dilation), self.groups,
+                None if self.input_size is None else list(self.input_size))
 
     def _load_from_state_dict(self, *args, **kwargs) -> None:
         super()._load_from_state_dict(*args, **kwargs)
@@ -190,6 +221,7 @@ class PackedConv2d(nn.Module):
         state.setdefault("post_op", "none")  # a copy pickled before post-ops and padding existed
         state.setdefault("post_op_scalars", [])
         state.setdefault("pad_outputs", 0)
+        state.setdefault("input_size", None)
         super().__setstate__(state)
         self._pack()
 
@@ -218,13 +250,33 @@ class PackedConv2d(nn.Module):
     def extra_repr(self) -> str:
         post_op = "" if self.post_op == "none" else f", post_op={self.post_op}{tuple(self.post_op_scalars) or ''}"
         post_op += f", pad_outputs={self.pad_outputs}" if self.pad_outputs else ""
+        post_op += f", input_size={self.input_size}" if self.input_size is not None else ""
         return (f"{self.in_channels}, {self.out_channels}, kernel_size={self.kernel_size}, stride={self.stride}, "
                 f"padding={self.padding}, dilation={self.dilation}, groups={self.groups}, "
                 f"bias={self.bias is not None}{post_op}")
 
 
-def pack_convolutions(module: nn.Module) -> nn.Module:
+def check_map_size(map_size: Optional[Sequence[int]]) -> Optional[Tuple[int, int, int]]:
+    """``map_size`` as (B, H, W), three positive ints; None stays None."""
+    if map_size is None:
+        return None
+    size = tuple(map_size) if isinstance(map_size, (tuple, list, torch.Size)) else None
+    if size is None or len(size) != 3 or not all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in size):
+        raise ValueError(f"map_size must be (B, H, W) with positive ints, got {map_size!r}")
+    return size
+
+
+def _input_size(conv: nn.Conv2d, map_size: Optional[Tuple[int, int, int]]) -> Optional[Tuple[int, int, int, int]]:
+    return None if map_size is None else (map_size[0], conv.in_channels, map_size[1], map_size[2])
+
+
+def pack_convolutions(module: nn.Module, map_size: Optional[Sequence[int]] = None) -> nn.Module:
     """A copy of ``module`` with every packable ``nn.Conv2d`` (float32, CPU, zero padding) a :class:`PackedConv2d`.
+
+    ``map_size`` (B, H, W): the batch and size of the maps every convolution of ``module`` reads
+    (a stage of same-size convolutions, such as the update block at 1/8 resolution); each is
+    packed for its input (B, C_in, H, W) (:class:`PackedConv2d`'s ``input_size``). None: oneDNN's
+    default blocking.
 
     A packable convolution followed by an ``nn.ReLU`` or ``nn.LeakyReLU`` in an ``nn.Sequential``
     takes it as its post-op, and the activation's place holds an ``nn.Identity``. Other
@@ -232,6 +284,7 @@ def pack_convolutions(module: nn.Module) -> nn.Module:
     False. The copy is for inference: build it again after the original's weights change
     (:class:`~raft_msf.model.derived.DerivedCopy` does).
     """
+    map_size = check_map_size(map_size)
     packed = copy.deepcopy(module)
     if not packing_available():
         return packed
@@ -240,10 +293,10 @@ def pack_convolutions(module: nn.Module) -> nn.Module:
         for name, next_name in zip(names, names[1:]):
             conv, activation = sequential._modules[name], sequential._modules[next_name]
             if packable(conv) and type(activation) in POST_OP_ACTIVATIONS:
-                sequential._modules[name] = PackedConv2d(conv, activation)
+                sequential._modules[name] = PackedConv2d(conv, activation, input_size=_input_size(conv, map_size))
                 sequential._modules[next_name] = nn.Identity()
     targets = [(parent, name, child) for parent in packed.modules() for name, child in parent.named_children()
                if packable(child)]
     for parent, name, child in targets:
-        setattr(parent, name, PackedConv2d(child))
+        setattr(parent, name, PackedConv2d(child, input_size=_input_size(child, map_size)))
     return packed

@@ -14,7 +14,8 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from ..ops.gates import gru_gates_, gru_update_
-from .packed import PackedConv2d, pack_convolutions, pack_weight, packed_conv2d, packable, packing_available
+from .packed import (PackedConv2d, check_map_size, pack_convolutions, pack_weight, packed_conv2d, packable,
+                     packing_available)
 from .upsample import bilinear_mask_logits
 
 __all__ = ["MotionEncoder", "GRUPass", "GRUContext", "SepConvGRU", "UpdateHead", "UpdateBlock", "pack_update_block"]
@@ -161,9 +162,11 @@ class SepConvGRU(nn.Module):
             context = context.contiguous(memory_format=torch.channels_last)
         passes = GRUPass(w_zr, self._context_term(context, c_zr, torch.cat([convz.bias, convr.bias]), padding),
                          w_q, self._context_term(context, c_q, convq.bias, padding))
-        if packed:
+        if packed:  # packed for this image's x = [h, motion] (no reorder by oneDNN on every step)
             padding = list(padding)
-            passes = passes._replace(weight_zr=pack_weight(w_zr, padding), weight_q=pack_weight(w_q, padding))
+            b, _, height, width = context.shape
+            passes = passes._replace(weight_zr=pack_weight(w_zr, padding, (b, w_zr.shape[1], height, width)),
+                                     weight_q=pack_weight(w_q, padding, (b, w_q.shape[1], height, width)))
         return passes
 
     def prepare(self, context: Tensor) -> GRUContext:
@@ -291,19 +294,22 @@ class UpdateBlock(nn.Module):
         return net, mask, self.disp_head(heads_in), self.sf_head(heads_in)
 
 
-def pack_update_block(block: UpdateBlock) -> UpdateBlock:
+def pack_update_block(block: UpdateBlock, map_size: Optional[Sequence[int]] = None) -> UpdateBlock:
     """The float32 CPU inference copy of an update block (the original is not touched).
 
-    :func:`~raft_msf.model.packed.pack_convolutions` of it, and the motion encoder's output
+    :func:`~raft_msf.model.packed.pack_convolutions` of it (``map_size`` (B, h, w): the 1/8
+    resolution grid its weights are packed for; None: oneDNN's default blocking), and the motion encoder's output
     convolution packed with its ReLU as post-op and ``STATE_CHANNELS`` zero output channels
     appended, into which the encoder writes the raw states instead of concatenating them (the
     same values; the 128-channel convolution also ran faster than the 122-channel one on the AMD
     EPYC Zen 5: :class:`~raft_msf.model.packed.PackedConv2d`). Without
     oneDNN packing, the copy as :func:`pack_convolutions` makes it.
     """
+    size = check_map_size(map_size)
     packed = copy.deepcopy(block)
     encoder = packed.encoder
     if packing_available() and packable(encoder.conv) and type(encoder.relu) is nn.ReLU:
-        encoder.conv = PackedConv2d(encoder.conv, encoder.relu, pad_outputs=STATE_CHANNELS)
+        encoder.conv = PackedConv2d(encoder.conv, encoder.relu, pad_outputs=STATE_CHANNELS,
+                                    input_size=None if size is None else (size[0], encoder.conv.in_channels, *size[1:]))
         encoder.relu = nn.Identity()
-    return pack_convolutions(packed)
+    return pack_convolutions(packed, map_size)

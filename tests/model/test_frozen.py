@@ -7,6 +7,7 @@ what it cannot snapshot.
 """
 
 import copy
+import dataclasses
 import io
 import warnings
 from unittest import mock
@@ -23,6 +24,7 @@ from raft_msf.model import raft_msf as raft_msf_module
 from raft_msf.model.fused_encoder import FusedEncoder
 from raft_msf.model.packed import PackedConv2d, packing_available
 from tests.model._builders import TINY, intrinsics, smooth_pair, tiny_model
+from tests.model._onednn import run_verbose, weight_reorders
 
 H, W = 32, 64
 #: float32 snapshot vs plain model: measured max |difference| over these tests 2.3e-5 px of
@@ -289,6 +291,12 @@ def test_what_cannot_be_snapshot_is_refused():
         optimize(fast)
     with pytest.raises(TypeError, match="RAFTMSF"):
         optimize(nn.Conv2d(3, 3, 1))
+    for bad in [(64,), (60, 64), (64.0, 64), (True, 64), 64, "ab"]:
+        with pytest.raises(ValueError, match=r"image_size must be \(height, width\), positive multiples of 8"):
+            optimize(tiny_model().eval(), image_size=bad)
+    for bad in [0, 2.0, True, None]:
+        with pytest.raises(ValueError, match="batch_size must be a positive int"):
+            optimize(tiny_model().eval(), image_size=(64, 64), batch_size=bad)
 
 
 def test_predict_runs_a_snapshot_of_a_plain_model():
@@ -298,16 +306,50 @@ def test_predict_runs_a_snapshot_of_a_plain_model():
     real = frozen_module.optimize
 
     def spy(m, *args, **kw):
-        calls.append(m)
+        calls.append((m, kw.get("image_size"), kw.get("batch_size")))
         return real(m, *args, **kw)
 
     with mock.patch.object(frozen_module, "optimize", spy):
         got = predict(model, img1[0], img2[0], K[0], size=None)
         again = predict(real(model), img1[0], img2[0], K[0], size=None)  # a snapshot passed: none made
-    assert calls == [model]
+        predict(model, img1[0], img2[0], K[0], size=(48, 96), flip_postprocess=True)
+    # packed for the network input: its size, and the flipped pair in the same batch
+    assert calls == [(model, (H, W), 1), (model, (48, 96), 2)]
     for name in ("disparity", "scene_flow_m", "optical_flow_px"):
         assert (getattr(got, name) == getattr(again, name)).all()
     model.train()
     predict(model, img1[0], img2[0], K[0], size=None)
     assert model.training  # its mode restored
     assert TINY["iters"] == model.config.iters
+
+
+def test_a_sized_snapshot_computes_the_same_bits_at_any_size():
+    model = tiny_model().eval()
+    sized, default = optimize(model, image_size=(H, W), batch_size=2), optimize(model)
+    assert sized.image_size == (H, W) and sized.batch_size == 2 and "image_size=(32, 64)" in repr(sized)
+    assert default.image_size is None
+    sizes = {m.input_size for m in sized.modules() if isinstance(m, PackedConv2d)}
+    assert sizes and {(s[0], s[2], s[3]) for s in sizes} == {(2, H // 8, W // 8)}  # the (B, h, w) grid
+    assert {m.input_size for m in default.modules() if isinstance(m, PackedConv2d)} == {None}
+    for batch, size in [(2, (H, W)), (1, (48, 96))]:
+        img1, img2 = smooth_pair(batch, *size)
+        pair = (img1, img2, intrinsics(batch, *size))
+        _close(sized(*pair), default(*pair), rtol=0.0, atol=0.0)
+
+
+@pytest.mark.skipif(not packing_available(), reason="this torch build has no oneDNN packing ops")
+def test_a_sized_snapshot_reorders_no_packed_weight(capfd):
+    # the release's widths at a 64x64 image (an 8x8 grid): unsized, the motion encoder's 256 -> 192
+    # convolution's weight was reordered on every call (72 ms of reorders per call; AMD EPYC Zen 5)
+    torch.manual_seed(0)
+    model = RAFTMSF(**{**dataclasses.asdict(load_config("release")), "iters": 2}).eval()
+    img1, img2 = smooth_pair(1, 64, 64)
+    pair = (img1, img2, intrinsics(1, 64, 64))
+    for fast in (optimize(model, image_size=(64, 64)), optimize(model)):
+        fast(*pair, final_only=True)  # oneDNN's primitives are made on the first call
+        _, log = run_verbose(capfd, lambda: fast(*pair, final_only=True))
+        reordered = weight_reorders(log)
+        if fast.image_size is not None:
+            assert reordered == [], "a weight packed for the snapshot's size is reordered on every call"
+        # the GRU packs its weights for each image's context, sized or not (1x5 and 5x1 convolutions)
+        assert not [line for line in reordered if "x1x5," in line or "x5x1," in line]

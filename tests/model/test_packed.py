@@ -10,6 +10,7 @@ from torch.nn import functional as F
 
 from raft_msf.model import packed as packed_module
 from raft_msf.model.packed import PackedConv2d, pack_convolutions, packing_available
+from tests.model._onednn import run_verbose, weight_reorders
 
 pytestmark = pytest.mark.skipif(not packing_available(), reason="this torch build has no oneDNN packing ops")
 
@@ -168,6 +169,22 @@ def test_a_packed_gru_packs_its_stacked_weights_and_runs_channels_last(context_d
     torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
 
 
+def test_a_packed_gru_packs_its_weights_for_the_images_x(monkeypatch):
+    # prepare() knows the shape of x = [h, motion] from the context: each weight is packed for it
+    # (on the AMD EPYC Zen 5 oneDNN's default blocking happened to be the one it picks for these)
+    from raft_msf.model import update as update_module
+
+    calls = []
+    real = update_module.pack_weight
+    monkeypatch.setattr(update_module, "pack_weight", lambda w, padding, size=None: calls.append(
+        (tuple(w.shape), tuple(size))) or real(w, padding, size))
+    gru = pack_convolutions(update_module.SepConvGRU(hidden_dim=8, input_dim=5 + 6, context_dim=5).eval())
+    with torch.no_grad():
+        gru.prepare(torch.randn(3, 5, 7, 9))
+    assert calls == [((16, 14, 1, 5), (3, 14, 7, 9)), ((8, 14, 1, 5), (3, 14, 7, 9)),
+                     ((16, 14, 5, 1), (3, 14, 7, 9)), ((8, 14, 5, 1), (3, 14, 7, 9))]
+
+
 def test_a_packed_motion_encoder_returns_one_channels_last_map():
     from raft_msf.model.update import MotionEncoder
 
@@ -279,10 +296,89 @@ def test_pack_update_block_writes_the_states_into_the_motion_convs_padding():
 def test_a_packed_conv_pickled_before_post_ops_loads():
     packed = PackedConv2d(nn.Conv2d(4, 6, 3, padding=1))
     state = packed.__getstate__()
-    for name in ("post_op", "post_op_scalars", "pad_outputs"):
+    for name in ("post_op", "post_op_scalars", "pad_outputs", "input_size"):
         del state[name]
     old = PackedConv2d.__new__(PackedConv2d)
     old.__setstate__(state)
     x = torch.randn(1, 4, 9, 9)
     with torch.no_grad():
-        assert old.post_op == "none" and old.pad_outputs == 0 and torch.equal(old(x), packed(x))
+        assert old.post_op == "none" and old.pad_outputs == 0 and old.input_size is None
+        assert torch.equal(old(x), packed(x))
+
+
+# The release's motion-encoder convolution at an 8x8 grid (a 64x64 image): packed without a shape,
+# oneDNN reordered its weight on every call (6.5 ms against a 0.09 ms convolution, AMD EPYC Zen 5);
+# and two 1/8-resolution ones of a 256x832 image whose default blocking is not the one picked.
+SHAPED = [((1, 256, 8, 8), dict(in_channels=256, out_channels=192, kernel_size=3, padding=1)),
+          ((1, 324, 32, 104), dict(in_channels=324, out_channels=256, kernel_size=1)),
+          ((2, 96, 9, 20), dict(in_channels=96, out_channels=40, kernel_size=(5, 1), padding=(2, 0)))]
+
+
+@pytest.mark.parametrize("shape,kwargs", SHAPED)
+def test_input_size_packs_the_weight_as_the_convolution_takes_it(capfd, shape, kwargs):
+    torch.manual_seed(0)
+    conv = nn.Conv2d(**kwargs)
+    x = torch.randn(shape).contiguous(memory_format=torch.channels_last)
+    sized, default = PackedConv2d(conv, input_size=shape), PackedConv2d(conv)
+    assert sized.input_size == shape and f"input_size={shape}" in repr(sized)
+    with torch.no_grad():
+        default(x)  # oneDNN's primitive is made once; the verbose calls below run it
+        sized(x)
+    got, log = run_verbose(capfd, lambda: sized(x))
+    assert weight_reorders(log) == [], "the weight packed for its input shape is reordered again"
+    with torch.no_grad():
+        assert torch.equal(got, default(x))  # the same convolution: the same bits
+        torch.testing.assert_close(got, conv(x), rtol=1e-5, atol=1e-5)
+
+
+def test_pack_weight_packs_for_its_input_size(capfd):
+    torch.manual_seed(0)
+    shape, kwargs = SHAPED[0]
+    weight = torch.randn(kwargs["out_channels"], kwargs["in_channels"], 3, 3)
+    x = torch.randn(shape).contiguous(memory_format=torch.channels_last)
+    sized, default = packed_module.pack_weight(weight, [1, 1], shape), packed_module.pack_weight(weight, [1, 1])
+    with torch.no_grad():
+        want = packed_module.packed_conv2d(x, default, [1, 1])
+        packed_module.packed_conv2d(x, sized, [1, 1])
+    got, log = run_verbose(capfd, lambda: packed_module.packed_conv2d(x, sized, [1, 1]))
+    assert weight_reorders(log) == []
+    assert torch.equal(got, want)
+
+
+def test_pack_update_block_packs_every_convolution_for_the_grid():
+    from raft_msf.model.update import UpdateBlock, pack_update_block
+
+    block = UpdateBlock(corr_channels=2 * 9, hidden_dim=8, context_dim=4, motion_corr_dims=(8, 8),
+                        motion_state_dims=(4, 4), motion_dim=12, head_dims=(4, 4), mask_dim=8).eval()
+    packed = pack_update_block(block, (2, 5, 7))
+    convs = [m for m in packed.modules() if isinstance(m, PackedConv2d)]
+    assert packed.encoder.conv.pad_outputs and packed.encoder.conv.input_size == (2, 8 + 3 * 4, 5, 7)
+    assert all(m.input_size == (2, m.in_channels, 5, 7) for m in convs)
+
+
+def test_input_size_errors():
+    conv = nn.Conv2d(4, 6, 3, padding=1)
+    for bad in [(1, 5, 8, 8), (1, 4, 8), (0, 4, 8, 8), (1, 4, 8.0, 8), (1, 4, True, 8), 8, "1488"]:
+        with pytest.raises(ValueError, match=r"input_size must be \(B, 4, H, W\)"):
+            PackedConv2d(conv, input_size=bad)
+    with pytest.raises(ValueError, match=r"input_size must be \(B, 6, H, W\)"):
+        packed_module.pack_weight(torch.randn(2, 6, 3, 3), [1, 1], (1, 4, 8, 8))
+    for bad in [(1, 8), (1, 8, 0), (1, 8, 8.5), 8]:
+        with pytest.raises(ValueError, match=r"map_size must be \(B, H, W\)"):
+            pack_convolutions(nn.Sequential(conv), bad)
+
+
+def test_input_size_survives_copies_and_pickles():
+    packed = PackedConv2d(nn.Conv2d(4, 6, 3, padding=1), input_size=[2, 4, 8, 8])
+    buf = io.BytesIO()
+    torch.save(packed, buf)
+    buf.seek(0)
+    for other in (copy.deepcopy(packed), torch.load(buf, weights_only=False)):
+        assert other.input_size == (2, 4, 8, 8)
+
+
+def test_pack_convolutions_packs_every_conv_for_its_input_on_the_map_size():
+    block = nn.Sequential(nn.Conv2d(5, 7, 3, padding=1), nn.ReLU(), nn.Conv2d(7, 3, 1))
+    packed = pack_convolutions(block, (2, 6, 10))
+    assert packed[0].input_size == (2, 5, 6, 10) and packed[2].input_size == (2, 7, 6, 10)
+    assert all(m.input_size is None for m in pack_convolutions(block) if isinstance(m, PackedConv2d))

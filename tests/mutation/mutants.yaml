@@ -357,8 +357,8 @@ mutants:
     note: the residual add writes into the second ReLU's output, which a forward hook on the ReLU has kept
   - id: packed_gru_packs_the_wrong_weight
     file: raft_msf/model/update.py
-    original: "weight_q=pack_weight(w_q, padding)"
-    replacement: "weight_q=pack_weight(w_zr[:w_q.shape[0]], padding)"
+    original: "weight_q=pack_weight(w_q, padding, (b, w_q.shape[1], height, width))"
+    replacement: "weight_q=pack_weight(w_zr[:w_q.shape[0]], padding, (b, w_q.shape[1], height, width))"
     tests: [tests/model/test_packed.py]
     note: the snapshot's GRU packs conv_z's share of the stacked weight as conv_q's
   - id: packed_gru_keeps_the_hidden_state_contiguous
@@ -407,10 +407,58 @@ mutants:
     note: the folded (context) encoder's ReLU(skip + y) loses its ReLU (the downsample skips can be negative)
   - id: packed_post_op_dropped
     file: raft_msf/model/packed.py
-    original: "sequential._modules[name] = PackedConv2d(conv, activation)"
-    replacement: "sequential._modules[name] = PackedConv2d(conv)"
+    original: "sequential._modules[name] = PackedConv2d(conv, activation, input_size=_input_size(conv, map_size))"
+    replacement: "sequential._modules[name] = PackedConv2d(conv, input_size=_input_size(conv, map_size))"
     tests: [tests/model/test_packed.py]
     note: pack_convolutions replaces a Sequential's activation by an Identity without fusing it
+  - id: packed_conv_ignores_its_input_size
+    file: raft_msf/model/packed.py
+    original: "None if self.input_size is None else list(self.input_size))"
+    replacement: "None)"
+    tests: [tests/model/test_packed.py]
+    note: PackedConv2d packs in oneDNN's default blocking whatever input_size says (a reorder per call)
+  - id: pack_weight_ignores_its_input_size
+    file: raft_msf/model/packed.py
+    original: "return _ops()._reorder_convolution_weight(weight, padding, [1, 1], [1, 1], 1, size)"
+    replacement: "return _ops()._reorder_convolution_weight(weight, padding, [1, 1], [1, 1], 1)"
+    tests: [tests/model/test_packed.py]
+    note: pack_weight drops its shape hint
+  - id: map_size_height_and_width_swapped
+    file: raft_msf/model/packed.py
+    original: "(map_size[0], conv.in_channels, map_size[1], map_size[2])"
+    replacement: "(map_size[0], conv.in_channels, map_size[2], map_size[1])"
+    tests: [tests/model/test_packed.py]
+    note: pack_convolutions packs for the transposed map
+  - id: motion_conv_not_packed_for_the_grid
+    file: raft_msf/model/update.py
+    original: "input_size=None if size is None else (size[0], encoder.conv.in_channels, *size[1:]))"
+    replacement: "input_size=None)"
+    tests: [tests/model/test_frozen.py]
+    note: the motion encoder's padded output convolution ignores the snapshot's grid
+  - id: gru_packed_without_the_context_shape
+    file: raft_msf/model/update.py
+    original: "passes = passes._replace(weight_zr=pack_weight(w_zr, padding, (b, w_zr.shape[1], height, width)),"
+    replacement: "passes = passes._replace(weight_zr=pack_weight(w_zr, padding),"
+    tests: [tests/model/test_packed.py]
+    note: the GRU's stacked z/r weight is packed in oneDNN's default blocking
+  - id: snapshot_grid_not_passed_to_the_stages
+    file: raft_msf/model/frozen.py
+    original: "stage = _float32_stage(stage, grid)"
+    replacement: "stage = _float32_stage(stage, None)"
+    tests: [tests/model/test_frozen.py]
+    note: optimize(image_size=) packs nothing for the size
+  - id: snapshot_grid_batch_ignored
+    file: raft_msf/model/frozen.py
+    original: "return batch_size, size[0] // DOWNSAMPLE, size[1] // DOWNSAMPLE"
+    replacement: "return 1, size[0] // DOWNSAMPLE, size[1] // DOWNSAMPLE"
+    tests: [tests/model/test_frozen.py]
+    note: the snapshot packs for batch 1 whatever batch_size says
+  - id: predict_snapshot_not_sized
+    file: raft_msf/inference.py
+    original: "net = as_inference_model(model, net_size, 2 * b if flip_postprocess else b)"
+    replacement: "net = as_inference_model(model)"
+    tests: [tests/model/test_frozen.py]
+    note: predict's snapshot is packed for no size
   - id: motion_states_written_in_the_wrong_order
     file: raft_msf/model/update.py
     original: "motion[:, -STATE_CHANNELS:] = torch.cat([flow, disp, sf], dim=1)"
