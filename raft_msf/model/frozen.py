@@ -9,7 +9,8 @@ that returns a frozen object (as ``torch.jit.freeze`` or an OpenVINO compiled mo
   norms, activations and residual adds fused (:class:`~raft_msf.model.fused_encoder.FusedEncoder`);
   the disparity-init head and the update block run with their convolution weights packed once
   for oneDNN, activations as its post-ops (:func:`~raft_msf.model.packed.pack_convolutions`),
-  the update block's heads on a channels-last hidden state;
+  the update block's heads on a channels-last hidden state; given the image size, every weight
+  is packed in the layout oneDNN's convolution picks for it (``optimize(image_size=)``);
 - bfloat16 on a CPU: the same stages as :class:`~raft_msf.model.bf16.Bf16Stage` copies;
 - other devices: a frozen copy running the plain formulation.
 
@@ -69,13 +70,15 @@ def _float32_stage(module: nn.Module, grid: Optional[Tuple[int, int, int]]) -> n
     """The float32 CPU copy of a stage: an encoder with its batch norms folded and, where oneDNN's
     ops work, its norms, activations and residual adds fused (:class:`FusedEncoder`); the
     1/8-resolution stages (disparity-init head, update block) with every convolution's weight
-    packed for oneDNN (for the (B, h, w) ``grid`` when given) and their activations as its
-    post-ops. The encoders' weights stay unpacked: packed, they measured no faster (fnet alone
-    0.94x, cnet 1.02x, a whole 256x832 call 1.00x; AMD EPYC, benchmarks/README.md)."""
+    packed for oneDNN and their activations as its post-ops. With the (B, h, w) 1/8-resolution
+    ``grid`` of an image size, every weight is packed for that size (the encoders' for one
+    image of it); without, the 1/8 stages' in oneDNN's default blocking and the encoders' not at
+    all (so packed they had measured no faster: fnet alone 0.94x, cnet 1.02x, a whole 256x832
+    call 1.00x; AMD EPYC, benchmarks/README.md)."""
     if isinstance(module, BasicEncoder):
         folded = fold_batch_norms(module)
         if FusedEncoder.supports(folded):
-            return FusedEncoder(folded)
+            return FusedEncoder(folded, None if grid is None else (grid[1] * DOWNSAMPLE, grid[2] * DOWNSAMPLE))
         return copy.deepcopy(folded) if folded is module else folded
     if isinstance(module, UpdateBlock):
         return pack_update_block(module, grid)
@@ -293,7 +296,8 @@ def optimize(model: RAFTMSF, dtype: Optional[torch.dtype] = None, *, image_size:
             native bf16 units runs emulated, usually far slower than float32, and warns so.
         image_size, batch_size: the (height, width) of the images and the batch the snapshot will
             mostly run (float32 on a CPU): the 1/8-resolution stages' weights are packed in the
-            layout oneDNN picks for that size (:class:`~raft_msf.model.packed.PackedConv2d`). Any
+            layout oneDNN picks for that size (:class:`~raft_msf.model.packed.PackedConv2d`; the
+            encoders' too, :class:`~raft_msf.model.fused_encoder.FusedEncoder`). Any
             size still runs, with the same outputs; where oneDNN picks another layout it reorders
             such a weight on every call: 0.3-3.7 ms per call from 128x416 to 376x1248, but a 64x64
             image without ``image_size`` took 93.5 against 23.1 ms (AMD EPYC Zen 5, 2 threads;

@@ -2,8 +2,9 @@
 
 :class:`FusedEncoder` runs an eval-mode :class:`~raft_msf.model.encoder.BasicEncoder` (float32,
 CPU) with fewer passes over its large maps: every convolution goes through oneDNN
-(``torch.ops.mkldnn._convolution_pointwise`` with the dense weight: the bits of ``F.conv2d``)
-and writes channels-last;
+(``torch.ops.mkldnn._convolution_pointwise`` with the dense weight, the bits of ``F.conv2d``, or
+with it packed for a given image size: the same bits without oneDNN's reorder of the weight on
+every call) and writes channels-last;
 
 - after a convolution without a norm (the context encoder, its batch norms folded by
   :func:`~raft_msf.model.encoder.fold_batch_norms`) the ReLU is oneDNN's post-op and
@@ -20,7 +21,7 @@ overwritten in place. Inference only (no autograd).
 
 from __future__ import annotations
 
-from typing import List, NamedTuple, Optional
+from typing import Dict, List, NamedTuple, Optional, Sequence, Tuple
 
 import torch
 from torch import Tensor, nn
@@ -60,23 +61,68 @@ class FusedEncoder(nn.Module):
         encoder: a BasicEncoder whose norms are all plain instance norms (no affine parameters,
             no running statistics) or ``nn.Identity`` (folded batch norms, ``norm="none"``);
             :meth:`supports` says whether it qualifies.
+        image_size: (H, W) of the images the copy is for, one at a time (the snapshot runs its
+            encoders image by image): every weight is packed in the blocking oneDNN's convolution
+            picks for its input then, where a dense weight is reordered by oneDNN on every call
+            (fnet 61.5 -> 60.5 ms, cnet 56.4 -> 55.5 ms per 256x832 image; AMD EPYC Zen 5, 2
+            threads, a development script; benchmarks/README.md). Other sizes run too, with the
+            same bits. None: the dense weights.
 
     Shape:
         - Input: (B, 3, H, W) float32 CPU, any memory format (channels-last is read without a copy).
         - Output: (B, output_dim, H/8, W/8), channels-last.
     """
 
-    def __init__(self, encoder: BasicEncoder):
+    def __init__(self, encoder: BasicEncoder, image_size: Optional[Sequence[int]] = None):
         super().__init__()
         if not self.supports(encoder):
             raise ValueError("encoder must be an eval-mode float32 CPU BasicEncoder whose norms are plain instance "
                              "norms or nn.Identity (fold its batch norms first), with ungrouped zero-padded convolutions")
+        self.image_size = _check_image_size(image_size)
         self.output_dim = encoder.conv2.out_channels
         self.stem = self._take(encoder.conv1, encoder.norm1)
         self.blocks = [(self._take(b.conv1, b.norm1), self._take(b.conv2, b.norm2),
                         None if b.downsample is None else self._take(b.downsample[0], b.downsample[1]))
                        for layer in (encoder.layer1, encoder.layer2, encoder.layer3) for b in layer]
         self.head = self._take(encoder.conv2, None)
+        self._pack()
+
+    def _pack(self) -> None:
+        """The packed weights for image_size (none without it), each for its convolution's input."""
+        self._packed: Dict[str, Tensor] = {}
+        if self.image_size is None:
+            return
+
+        def pack(conv: _Conv, hw: Tuple[int, int]) -> Tuple[int, int]:
+            weight = self._buffers[conv.weight]
+            with torch.no_grad():
+                self._packed[conv.weight] = torch.ops.mkldnn._reorder_convolution_weight(
+                    weight.contiguous(), conv.padding, conv.stride, [1, 1], 1, [1, weight.shape[1], *hw])
+            kh, kw = weight.shape[-2:]
+            return ((hw[0] + 2 * conv.padding[0] - kh) // conv.stride[0] + 1,
+                    (hw[1] + 2 * conv.padding[1] - kw) // conv.stride[1] + 1)
+
+        hw = pack(self.stem, self.image_size)
+        for conv1, conv2, downsample in self.blocks:
+            if downsample is not None:
+                pack(downsample, hw)
+            hw = pack(conv2, pack(conv1, hw))
+        pack(self.head, hw)
+
+    def _load_from_state_dict(self, *args, **kwargs) -> None:
+        super()._load_from_state_dict(*args, **kwargs)
+        self._pack()  # the packed copies follow the loaded weights
+
+    # oneDNN tensors have no storage to copy or pickle: copies carry the dense weights and pack them again.
+    def __getstate__(self):
+        state = super().__getstate__().copy()
+        del state["_packed"]
+        return state
+
+    def __setstate__(self, state) -> None:
+        state.setdefault("image_size", None)  # a copy pickled before packing existed
+        super().__setstate__(state)
+        self._pack()
 
     @staticmethod
     def supports(encoder: nn.Module) -> bool:
@@ -110,8 +156,9 @@ class FusedEncoder(nn.Module):
     def _conv(self, x: Tensor, conv: _Conv, relu: bool, residual: Optional[Tensor] = None) -> Tensor:
         """conv(x), then its norm, ReLU (when ``relu``) and ``act(y + residual)``; see instance_norm_."""
         fuse_relu = relu and conv.norm_eps is None
+        weight = self._packed.get(conv.weight, self._buffers[conv.weight])
         y = torch.ops.mkldnn._convolution_pointwise(
-            x, self._buffers[conv.weight], None if conv.bias is None else self._buffers[conv.bias], conv.padding,
+            x, weight, None if conv.bias is None else self._buffers[conv.bias], conv.padding,
             conv.stride, [1, 1], 1, "relu" if fuse_relu else "none", [], "")
         if conv.norm_eps is not None:
             return instance_norm_(y, residual, conv.norm_eps, relu)
@@ -136,4 +183,15 @@ class FusedEncoder(nn.Module):
     def extra_repr(self) -> str:
         norms = {"instance" if c.norm_eps is not None else "none"
                  for c in [self.stem] + [c for block in self.blocks for c in block if c is not None]}
-        return f"output_dim={self.output_dim}, blocks={len(self.blocks)}, norms={'/'.join(sorted(norms))}"
+        size = "" if self.image_size is None else f", image_size={self.image_size}"
+        return f"output_dim={self.output_dim}, blocks={len(self.blocks)}, norms={'/'.join(sorted(norms))}{size}"
+
+
+def _check_image_size(image_size: Optional[Sequence[int]]) -> Optional[Tuple[int, int]]:
+    """``image_size`` as (H, W), two positive ints; None stays None."""
+    if image_size is None:
+        return None
+    size = tuple(image_size) if isinstance(image_size, (tuple, list, torch.Size)) else None
+    if size is None or len(size) != 2 or not all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in size):
+        raise ValueError(f"image_size must be (H, W) with positive ints, got {image_size!r}")
+    return size

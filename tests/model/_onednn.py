@@ -19,6 +19,11 @@ def weight_reorders(verbose_output: str) -> list:
     return found
 
 
+def all_reorders(verbose_output: str) -> list:
+    """Every reorder oneDNN ran in ``ONEDNN_VERBOSE`` output (of weights dense or packed, or of maps)."""
+    return [line for line in verbose_output.splitlines() if ",exec,cpu,reorder," in line]
+
+
 def run_verbose(capfd, fn):
     """fn() with oneDNN's verbose output on; that output (oneDNN prints to the process's stdout)."""
     capfd.readouterr()

@@ -331,6 +331,9 @@ def test_a_sized_snapshot_computes_the_same_bits_at_any_size():
     sizes = {m.input_size for m in sized.modules() if isinstance(m, PackedConv2d)}
     assert sizes and {(s[0], s[2], s[3]) for s in sizes} == {(2, H // 8, W // 8)}  # the (B, h, w) grid
     assert {m.input_size for m in default.modules() if isinstance(m, PackedConv2d)} == {None}
+    if packing_available():  # the encoders' weights packed for one image of the size, or not at all
+        assert sized.fnet.image_size == sized.cnet.image_size == (H, W) and sized.fnet._packed
+        assert default.fnet.image_size is None and not default.fnet._packed
     for batch, size in [(2, (H, W)), (1, (48, 96))]:
         img1, img2 = smooth_pair(batch, *size)
         pair = (img1, img2, intrinsics(batch, *size))

@@ -10,6 +10,7 @@ from torch import nn
 from raft_msf.model.encoder import BasicEncoder, InstanceNorm2d, fold_batch_norms
 from raft_msf.model.fused_encoder import FusedEncoder
 from raft_msf.model.packed import packing_available
+from tests.model._onednn import all_reorders, run_verbose
 
 pytestmark = pytest.mark.skipif(not packing_available(), reason="this torch build has no oneDNN ops")
 
@@ -106,3 +107,51 @@ def test_errors():
 def test_not_supported_without_onednn(monkeypatch):
     monkeypatch.setattr(torch.backends.mkldnn, "enabled", False)
     assert not FusedEncoder.supports(encoder("instance"))
+
+
+@pytest.mark.parametrize("norm", ["instance", "batch"])
+def test_an_image_size_packs_every_weight_with_the_bits_of_the_dense_ones(capfd, norm):
+    # the release's widths: at 64x64, oneDNN's default blocking of two of fnet's weights is not
+    # the one its convolutions pick (AMD EPYC Zen 5), which the small test encoders' always was
+    torch.manual_seed(0)
+    folded = fold_batch_norms(BasicEncoder(output_dim=256, norm=norm).eval())
+    dense, sized = FusedEncoder(folded), FusedEncoder(folded, image_size=(64, 64))
+    assert sized.image_size == (64, 64) and "image_size=(64, 64)" in repr(sized) and dense.image_size is None
+    x = images(1, 64, 64).contiguous(memory_format=torch.channels_last)
+    with torch.no_grad():
+        want = dense(x)
+        sized(x)  # oneDNN's primitives are made on the first call
+    got, log = run_verbose(capfd, lambda: sized(x))
+    assert all_reorders(log) == [], "a weight packed for its input is reordered on every call"
+    assert torch.equal(got, want)
+    with torch.no_grad():  # another size, or a batch: the same bits too
+        other = images(2, 32, 24)
+        assert torch.equal(sized(other), dense(other))
+
+
+def test_an_image_size_survives_copies_pickles_and_load_state_dict():
+    fused = FusedEncoder(encoder("instance"), image_size=[24, 40])
+    x = images(1)
+    buf = io.BytesIO()
+    torch.save(fused, buf)
+    buf.seek(0)
+    with torch.no_grad():
+        want = fused(x)
+        for other in (copy.deepcopy(fused), torch.load(buf, weights_only=False)):
+            assert other.image_size == (24, 40) and other._packed.keys() == fused._packed.keys()
+            assert torch.equal(other(x), want)
+        changed = FusedEncoder(encoder("instance", seed=1), image_size=(24, 40))
+        fused.load_state_dict(changed.state_dict())  # the packed copies follow the loaded weights
+        assert torch.equal(fused(x), changed(x))
+    old_state = fused.__getstate__()
+    del old_state["image_size"]  # a copy pickled before packing existed
+    old = FusedEncoder.__new__(FusedEncoder)
+    old.__setstate__(old_state)
+    with torch.no_grad():
+        assert old.image_size is None and old._packed == {} and torch.equal(old(x), changed(x))
+
+
+def test_image_size_errors():
+    for bad in [(24,), (24, 0), (24.0, 40), (True, 40), 24, "ab"]:
+        with pytest.raises(ValueError, match=r"image_size must be \(H, W\) with positive ints"):
+            FusedEncoder(encoder("instance"), image_size=bad)

@@ -459,6 +459,30 @@ mutants:
     replacement: "net = as_inference_model(model)"
     tests: [tests/model/test_frozen.py]
     note: predict's snapshot is packed for no size
+  - id: fused_encoder_packs_without_the_input_shape
+    file: raft_msf/model/fused_encoder.py
+    original: "weight.contiguous(), conv.padding, conv.stride, [1, 1], 1, [1, weight.shape[1], *hw])"
+    replacement: "weight.contiguous(), conv.padding, conv.stride, [1, 1], 1)"
+    tests: [tests/model/test_fused_encoder.py]
+    note: the encoder's weights are packed in oneDNN's default blocking, not its convolution's
+  - id: fused_encoder_ignores_the_stride_in_the_map_size
+    file: raft_msf/model/fused_encoder.py
+    original: "return ((hw[0] + 2 * conv.padding[0] - kh) // conv.stride[0] + 1,"
+    replacement: "return ((hw[0] + 2 * conv.padding[0] - kh) + 1,"
+    tests: [tests/model/test_fused_encoder.py]
+    note: the packing hints of the layers after a strided convolution have the wrong height
+  - id: fused_encoder_forward_takes_the_dense_weight
+    file: raft_msf/model/fused_encoder.py
+    original: "weight = self._packed.get(conv.weight, self._buffers[conv.weight])"
+    replacement: "weight = self._buffers[conv.weight]"
+    tests: [tests/model/test_fused_encoder.py]
+    note: the packed weights are made and never used
+  - id: snapshot_encoders_not_packed_for_the_size
+    file: raft_msf/model/frozen.py
+    original: "return FusedEncoder(folded, None if grid is None else (grid[1] * DOWNSAMPLE, grid[2] * DOWNSAMPLE))"
+    replacement: "return FusedEncoder(folded)"
+    tests: [tests/model/test_frozen.py]
+    note: optimize(image_size=) leaves the encoders' weights dense
   - id: motion_states_written_in_the_wrong_order
     file: raft_msf/model/update.py
     original: "motion[:, -STATE_CHANNELS:] = torch.cat([flow, disp, sf], dim=1)"
