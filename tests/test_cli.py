@@ -262,3 +262,16 @@ def test_demo_smoke(tmp_path):
         assert (out / "pictures" / name).stat().st_size > 0
     assert any((out / "error_maps").iterdir())
     assert Path(report["training"]["weights"]).exists()
+
+
+@pytest.mark.parametrize("flip", [False, True])
+def test_infer_snapshot_is_packed_for_the_network_size(images, weights, tmp_path, monkeypatch, flip):
+    import raft_msf.model as model_package
+
+    calls = []
+    real = model_package.optimize
+    monkeypatch.setattr(model_package, "optimize", lambda m, *a, **kw: calls.append(kw) or real(m, *a, **kw))
+    code = main(["infer", str(images / "000000.png"), str(images / "000001.png"), "--weights", str(weights),
+                 "--out", str(tmp_path / "out"), *SIZE, *MANUAL_K, "--threads", "1"] + (["--flip-pp"] if flip else []))
+    assert code == 0
+    assert calls == [{"image_size": (32, 96), "batch_size": 2 if flip else 1}]  # the flipped pair in one batch

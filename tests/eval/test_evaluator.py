@@ -6,6 +6,7 @@ import csv
 import hashlib
 import json
 import shutil
+from unittest import mock
 
 import numpy as np
 import pytest
@@ -28,6 +29,7 @@ from raft_msf.eval.evaluator import (
 from raft_msf.eval.metrics import outlier_mask
 from raft_msf.geometry import KITTI_BASELINE_M
 from raft_msf.model import SceneFlowOutput
+from raft_msf.model import frozen as frozen_module
 
 from .conftest import TREE_W, tree_K
 
@@ -124,7 +126,11 @@ def test_end_to_end_tiny_model_writes_json_csv_and_error_maps(synthetic_root, tm
     out = capsys.readouterr().out
     assert "SF" in out and "D1" in out and "abs_rel" in out
     # Only the forward direction is scored: one direction gives the same numbers.
-    res1 = evaluate_kitti2015(model, ds, size=(SYN_H // 2, SYN_W // 2), progress=False, bidirectional=False)
+    calls = []
+    real = frozen_module.optimize
+    with mock.patch.object(frozen_module, "optimize", lambda m, *a, **kw: calls.append(kw) or real(m, *a, **kw)):
+        res1 = evaluate_kitti2015(model, ds, size=(SYN_H // 2, SYN_W // 2), progress=False, bidirectional=False)
+    assert calls == [{"image_size": (SYN_H // 2, SYN_W // 2), "batch_size": 1}]  # packed for the network size
     assert res1["metrics"]["SF-all"] == pytest.approx(m["SF-all"])
     assert res1["metrics"]["Fl-EPE"] == pytest.approx(m["Fl-EPE"], rel=1e-4)
 

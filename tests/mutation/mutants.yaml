@@ -483,6 +483,18 @@ mutants:
     replacement: "return FusedEncoder(folded)"
     tests: [tests/model/test_frozen.py]
     note: optimize(image_size=) leaves the encoders' weights dense
+  - id: infer_snapshot_ignores_the_flipped_batch
+    file: raft_msf/cli.py
+    original: "model = _compiled_if(model, args.compile, tuple(args.size), 2 if args.flip_pp else 1)"
+    replacement: "model = _compiled_if(model, args.compile, tuple(args.size), 1)"
+    tests: [tests/test_cli.py]
+    note: raft-msf infer --flip-pp packs its snapshot for one image per call instead of the pair and its flip
+  - id: kitti_eval_snapshot_not_sized
+    file: raft_msf/eval/evaluator.py
+    original: "net = as_inference_model(model, size, 2 if bidirectional else 1)"
+    replacement: "net = as_inference_model(model)"
+    tests: [tests/eval/test_evaluator.py]
+    note: the KITTI evaluation's snapshot is packed for no size
   - id: motion_states_written_in_the_wrong_order
     file: raft_msf/model/update.py
     original: "motion[:, -STATE_CHANNELS:] = torch.cat([flow, disp, sf], dim=1)"
