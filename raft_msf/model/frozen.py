@@ -159,6 +159,8 @@ class InferenceModel(RAFTMSF):
         precision: "float32" (packed stages on a CPU), "bfloat16" (bf16 stages, CPU) or "autocast"
             (the model's own autocast; a ``mixed_precision`` model without native bf16 or off the CPU).
         device: the device the snapshot runs on (the original's).
+        image_size, batch_size: what a float32 CPU snapshot's weights are packed for
+            (:func:`optimize`); None without ``image_size`` and for other precisions and devices.
     """
 
     def __init__(self, model: RAFTMSF, dtype: Optional[torch.dtype] = None, *,
@@ -188,15 +190,18 @@ class InferenceModel(RAFTMSF):
         self.config = model.config
         self.precision = precision
         self.device = device
+        packed = precision == "float32" and device.type == "cpu"
+        if not packed:
+            grid = None  # other precisions and devices have no packed weights
         self.image_size = None if grid is None else (grid[1] * DOWNSAMPLE, grid[2] * DOWNSAMPLE)
-        self.batch_size = batch_size
+        self.batch_size = None if grid is None else batch_size
         with torch.inference_mode(False), torch.no_grad():  # plain tensors: usable outside inference_mode too
             snapshot = _snapshot_copy(model)
             for name in STAGES:
                 stage = getattr(snapshot, name)
                 if precision == "bfloat16":
                     stage = Bf16Stage(stage)
-                elif precision == "float32" and device.type == "cpu":
+                elif packed:
                     stage = _float32_stage(stage, grid)
                 setattr(self, name, stage)
         self.train(False)
@@ -259,7 +264,8 @@ class InferenceModel(RAFTMSF):
             return super().forward_bidirectional(img1, img2, K, K2, iters=iters, final_only=final_only)
 
     def extra_repr(self) -> str:
-        size = "" if self.image_size is None else f", image_size={self.image_size}, batch_size={self.batch_size}"
+        image_size = getattr(self, "image_size", None)  # None in a snapshot pickled before packing for a size
+        size = "" if image_size is None else f", image_size={image_size}, batch_size={self.batch_size}"
         return f"precision={self.precision}, device={self.device}{size}"
 
 

@@ -18,7 +18,8 @@ from .packed import (PackedConv2d, check_map_size, pack_convolutions, pack_weigh
                      packing_available)
 from .upsample import bilinear_mask_logits
 
-__all__ = ["MotionEncoder", "GRUPass", "GRUContext", "SepConvGRU", "UpdateHead", "UpdateBlock", "pack_update_block"]
+__all__ = ["MotionEncoder", "GRUPass", "GRUContext", "SepConvGRU", "PackedSepConvGRU", "UpdateHead", "UpdateBlock",
+           "pack_update_block"]
 
 #: Raw state channels the motion encoder appends to its features: induced flow (2), disparity (1), scene flow (3).
 STATE_CHANNELS = 6
@@ -216,6 +217,58 @@ class SepConvGRU(nn.Module):
         return self.step(h, x[:, self.context_dim:], self.prepare(x[:, :self.context_dim]))
 
 
+class PackedSepConvGRU(SepConvGRU):
+    """A snapshot's :class:`SepConvGRU` for one map size: :meth:`prepare`'s weights made once.
+
+    Per pass, the stacked z/r weight and the q weight over [h, motion] and the context's share of
+    both (with the biases) as :class:`~raft_msf.model.packed.PackedConv2d` copies, each packed for
+    its input on the (B, h, w) ``map_size``; :meth:`prepare` then only runs the two context
+    convolutions per pass, where :class:`SepConvGRU` splits, stacks and packs the weights for every
+    image (9.4 ms per 256x832 call with its context convolutions at 412 GFLOP/s, AMD EPYC Zen 5;
+    benchmarks/README.md). The six convolutions stay (the state-dict layout); :meth:`step` is
+    :class:`SepConvGRU`'s on the prepared passes.
+
+    Args:
+        gru: a SepConvGRU with ``context_dim`` > 0 whose convolutions are packable (float32, CPU).
+        map_size: (B, h, w) of the maps the GRU will run on (other sizes run too, with the same values).
+    """
+
+    def __init__(self, gru: SepConvGRU, map_size: Sequence[int]):
+        nn.Module.__init__(self)
+        size = check_map_size(map_size)
+        if type(gru) is not SepConvGRU or gru.context_dim == 0 or size is None:
+            raise ValueError("PackedSepConvGRU needs a SepConvGRU with context_dim > 0 and a map_size (B, h, w), got "
+                             f"{type(gru).__name__} with context_dim {getattr(gru, 'context_dim', None)}, {map_size!r}")
+        self.hidden_dim, self.context_dim = gru.hidden_dim, gru.context_dim
+        for name in ("convz1", "convr1", "convq1", "convz2", "convr2", "convq2"):
+            setattr(self, name, copy.deepcopy(getattr(gru, name)))
+        self.passes = nn.ModuleList([self._pack_pass(self.convz1, self.convr1, self.convq1, size),
+                                     self._pack_pass(self.convz2, self.convr2, self.convq2, size)])
+
+    def _pack_pass(self, convz: nn.Module, convr: nn.Module, convq: nn.Module, size) -> nn.ModuleDict:
+        with torch.no_grad():
+            w_zr, c_zr = self._split(torch.cat([convz.weight, convr.weight]))
+            w_q, c_q = self._split(convq.weight)
+            parts = {"zr": (w_zr, None), "q": (w_q, None), "context_zr": (c_zr, torch.cat([convz.bias, convr.bias])),
+                     "context_q": (c_q, convq.bias)}
+            packed = {}
+            for name, (weight, bias) in parts.items():
+                conv = nn.Conv2d(weight.shape[1], weight.shape[0], tuple(weight.shape[-2:]), padding=convz.padding,
+                                 bias=bias is not None)
+                conv.weight.copy_(weight)
+                if bias is not None:
+                    conv.bias.copy_(bias)
+                packed[name] = PackedConv2d(conv, input_size=(size[0], weight.shape[1], size[1], size[2]))
+        return nn.ModuleDict(packed)
+
+    def prepare(self, context: Tensor) -> GRUContext:
+        if context.dim() != 4 or context.shape[1] != self.context_dim:
+            raise ValueError(f"context must be (B, {self.context_dim}, h, w), got {tuple(context.shape)}")
+        context = context.contiguous(memory_format=torch.channels_last)
+        return GRUContext(*(GRUPass(p["zr"].packed_weight, p["context_zr"](context), p["q"].packed_weight,
+                                    p["context_q"](context)) for p in self.passes))
+
+
 class UpdateHead(nn.Sequential):
     """Three 3x3 convs, LeakyReLU(0.1) between them: in_dim -> dims[0] -> dims[1] -> out_dim."""
 
@@ -312,4 +365,8 @@ def pack_update_block(block: UpdateBlock, map_size: Optional[Sequence[int]] = No
         encoder.conv = PackedConv2d(encoder.conv, encoder.relu, pad_outputs=STATE_CHANNELS,
                                     input_size=None if size is None else (size[0], encoder.conv.in_channels, *size[1:]))
         encoder.relu = nn.Identity()
-    return pack_convolutions(packed, map_size)
+    packed = pack_convolutions(packed, map_size)
+    gru = packed.gru
+    if size is not None and gru.context_dim > 0 and isinstance(gru.convz1, PackedConv2d):
+        packed.gru = PackedSepConvGRU(gru, size)
+    return packed

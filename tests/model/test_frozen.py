@@ -24,7 +24,7 @@ from raft_msf.model import raft_msf as raft_msf_module
 from raft_msf.model.fused_encoder import FusedEncoder
 from raft_msf.model.packed import PackedConv2d, packing_available
 from tests.model._builders import TINY, intrinsics, smooth_pair, tiny_model
-from tests.model._onednn import run_verbose, weight_reorders
+from tests.model._onednn import all_reorders, run_verbose, weight_reorders
 
 H, W = 32, 64
 #: float32 snapshot vs plain model: measured max |difference| over these tests 2.3e-5 px of
@@ -327,7 +327,9 @@ def test_a_sized_snapshot_computes_the_same_bits_at_any_size():
     model = tiny_model().eval()
     sized, default = optimize(model, image_size=(H, W), batch_size=2), optimize(model)
     assert sized.image_size == (H, W) and sized.batch_size == 2 and "image_size=(32, 64)" in repr(sized)
-    assert default.image_size is None
+    assert default.image_size is None and default.batch_size is None
+    bf16 = optimize(model, dtype=torch.bfloat16, image_size=(H, W), batch_size=2)
+    assert bf16.image_size is None and bf16.batch_size is None  # nothing packed for it
     sizes = {m.input_size for m in sized.modules() if isinstance(m, PackedConv2d)}
     assert sizes and {(s[0], s[2], s[3]) for s in sizes} == {(2, H // 8, W // 8)}  # the (B, h, w) grid
     assert {m.input_size for m in default.modules() if isinstance(m, PackedConv2d)} == {None}
@@ -352,7 +354,7 @@ def test_a_sized_snapshot_reorders_no_packed_weight(capfd):
         fast(*pair, final_only=True)  # oneDNN's primitives are made on the first call
         _, log = run_verbose(capfd, lambda: fast(*pair, final_only=True))
         reordered = weight_reorders(log)
-        if fast.image_size is not None:
-            assert reordered == [], "a weight packed for the snapshot's size is reordered on every call"
+        if fast.image_size is not None:  # every weight made once, for this size: no reorder at all
+            assert all_reorders(log) == [], "the snapshot reorders a weight on every call at its own size"
         # the GRU packs its weights for each image's context, sized or not (1x5 and 5x1 convolutions)
         assert not [line for line in reordered if "x1x5," in line or "x5x1," in line]

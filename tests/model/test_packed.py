@@ -354,6 +354,7 @@ def test_pack_update_block_packs_every_convolution_for_the_grid():
     convs = [m for m in packed.modules() if isinstance(m, PackedConv2d)]
     assert packed.encoder.conv.pad_outputs and packed.encoder.conv.input_size == (2, 8 + 3 * 4, 5, 7)
     assert all(m.input_size == (2, m.in_channels, 5, 7) for m in convs)
+    assert type(packed.gru).__name__ == "PackedSepConvGRU" and type(pack_update_block(block).gru).__name__ == "SepConvGRU"
 
 
 def test_input_size_errors():
@@ -382,3 +383,53 @@ def test_pack_convolutions_packs_every_conv_for_its_input_on_the_map_size():
     packed = pack_convolutions(block, (2, 6, 10))
     assert packed[0].input_size == (2, 5, 6, 10) and packed[2].input_size == (2, 7, 6, 10)
     assert all(m.input_size is None for m in pack_convolutions(block) if isinstance(m, PackedConv2d))
+
+
+def _gru(context_dim=5):
+    from raft_msf.model.update import SepConvGRU
+
+    torch.manual_seed(0)
+    return SepConvGRU(hidden_dim=8, input_dim=context_dim + 6, context_dim=context_dim).eval()
+
+
+def test_a_gru_packed_for_a_map_size_prepares_the_same_passes_once():
+    from raft_msf.model.update import PackedSepConvGRU
+
+    gru = _gru()
+    per_image, sized = pack_convolutions(gru), PackedSepConvGRU(pack_convolutions(gru), (2, 7, 9))
+    assert all(p[name].input_size == (2, p[name].in_channels, 7, 9) for p in sized.passes for name in p)
+    h, motion, context = torch.randn(2, 8, 7, 9), torch.randn(2, 6, 7, 9), torch.randn(2, 5, 7, 9)
+    with torch.no_grad():
+        want, got = gru.prepare(context), sized.prepare(context)
+        for w, g in zip(want, got):
+            torch.testing.assert_close(g.context_zr, w.context_zr, rtol=1e-5, atol=1e-5)
+            torch.testing.assert_close(g.context_q, w.context_q, rtol=1e-5, atol=1e-5)
+            assert g.weight_zr.is_mkldnn and g.weight_q.is_mkldnn
+        step = sized.step(h, motion, got)
+        torch.testing.assert_close(step, gru.step(h, motion, want), rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(step, per_image.step(h, motion, per_image.prepare(context)), rtol=1e-6, atol=1e-6)
+        other = torch.randn(1, 5, 4, 11), torch.randn(1, 8, 4, 11), torch.randn(1, 6, 4, 11)  # another size
+        torch.testing.assert_close(sized.step(other[1], other[2], sized.prepare(other[0])),
+                                   gru.step(other[1], other[2], gru.prepare(other[0])), rtol=1e-5, atol=1e-5)
+    for copied in (copy.deepcopy(sized), torch.load(_saved(sized), weights_only=False)):
+        with torch.no_grad():
+            assert torch.equal(copied.step(h, motion, copied.prepare(context)), step)
+    assert sized.state_dict().keys() >= gru.state_dict().keys()  # the six convolutions stay
+
+
+def _saved(module):
+    buf = io.BytesIO()
+    torch.save(module, buf)
+    buf.seek(0)
+    return buf
+
+
+def test_packed_gru_errors():
+    from raft_msf.model.update import PackedSepConvGRU
+
+    with pytest.raises(ValueError, match="context_dim > 0 and a map_size"):
+        PackedSepConvGRU(pack_convolutions(_gru(0)), (1, 4, 4))
+    with pytest.raises(ValueError, match="map_size must be"):
+        PackedSepConvGRU(pack_convolutions(_gru()), (1, 4))
+    with pytest.raises(ValueError, match=r"context must be \(B, 5, h, w\)"):
+        PackedSepConvGRU(pack_convolutions(_gru()), (1, 4, 4)).prepare(torch.randn(1, 4, 4, 4))

@@ -495,6 +495,24 @@ mutants:
     replacement: "net = as_inference_model(model)"
     tests: [tests/eval/test_evaluator.py]
     note: the KITTI evaluation's snapshot is packed for no size
+  - id: packed_gru_context_terms_swapped
+    file: raft_msf/model/update.py
+    original: "p[\"context_q\"](context)) for p in self.passes))"
+    replacement: "p[\"context_q\"](context)) for p in self.passes[::-1]))"
+    tests: [tests/model/test_packed.py]
+    note: the sized GRU prepares its 5x1 pass for the 1x5 one and back
+  - id: packed_gru_zr_bias_dropped
+    file: raft_msf/model/update.py
+    original: "\"context_zr\": (c_zr, torch.cat([convz.bias, convr.bias])),"
+    replacement: "\"context_zr\": (c_zr, torch.zeros_like(torch.cat([convz.bias, convr.bias]))),"
+    tests: [tests/model/test_packed.py]
+    note: the sized GRU's z/r gates lose their biases
+  - id: sized_update_block_keeps_the_per_image_gru
+    file: raft_msf/model/update.py
+    original: "        packed.gru = PackedSepConvGRU(gru, size)\n"
+    replacement: "        pass\n"
+    tests: [tests/model/test_packed.py, tests/model/test_frozen.py]
+    note: a sized snapshot's GRU splits and packs its weights for every image again
   - id: motion_states_written_in_the_wrong_order
     file: raft_msf/model/update.py
     original: "motion[:, -STATE_CHANNELS:] = torch.cat([flow, disp, sf], dim=1)"
