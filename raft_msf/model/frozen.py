@@ -72,9 +72,9 @@ def _float32_stage(module: nn.Module, grid: Optional[Tuple[int, int, int]]) -> n
     1/8-resolution stages (disparity-init head, update block) with every convolution's weight
     packed for oneDNN and their activations as its post-ops. With the (B, h, w) 1/8-resolution
     ``grid`` of an image size, every weight is packed for that size (the encoders' for one
-    image of it); without, the 1/8 stages' in oneDNN's default blocking and the encoders' not at
-    all (so packed they had measured no faster: fnet alone 0.94x, cnet 1.02x, a whole 256x832
-    call 1.00x; AMD EPYC, benchmarks/README.md)."""
+    image of it). Without, the 1/8 stages' weights are packed in oneDNN's default blocking and the
+    encoders' stay dense (packed without a size they had measured no faster: fnet alone 0.94x,
+    cnet 1.02x, a whole 256x832 call 1.00x; AMD EPYC, benchmarks/README.md)."""
     if isinstance(module, BasicEncoder):
         folded = fold_batch_norms(module)
         if FusedEncoder.supports(folded):

@@ -71,14 +71,14 @@ def packing_available() -> bool:
     return torch.backends.mkldnn.enabled and _packing_works()
 
 
-def check_input_size(input_size: Optional[Sequence[int]], in_channels: int, name: str = "input_size") -> Optional[List[int]]:
+def check_input_size(input_size: Optional[Sequence[int]], in_channels: int) -> Optional[List[int]]:
     """``input_size`` as a list of four positive ints (B, C_in, H, W) with C_in = ``in_channels``; None stays None."""
     if input_size is None:
         return None
     size = list(input_size) if isinstance(input_size, (tuple, list, torch.Size)) else None
     if (size is None or len(size) != 4 or not all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in size)
             or size[1] != in_channels):
-        raise ValueError(f"{name} must be (B, {in_channels}, H, W) with positive ints (the convolution's input), "
+        raise ValueError(f"input_size must be (B, {in_channels}, H, W) with positive ints (the convolution's input), "
                          f"got {input_size!r}")
     return size
 

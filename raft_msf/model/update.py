@@ -355,8 +355,9 @@ def pack_update_block(block: UpdateBlock, map_size: Optional[Sequence[int]] = No
     convolution packed with its ReLU as post-op and ``STATE_CHANNELS`` zero output channels
     appended, into which the encoder writes the raw states instead of concatenating them (the
     same values; the 128-channel convolution also ran faster than the 122-channel one on the AMD
-    EPYC Zen 5: :class:`~raft_msf.model.packed.PackedConv2d`). Without
-    oneDNN packing, the copy as :func:`pack_convolutions` makes it.
+    EPYC Zen 5: :class:`~raft_msf.model.packed.PackedConv2d`). With a ``map_size`` the GRU becomes a
+    :class:`PackedSepConvGRU` (its per-image weights made once). Without oneDNN packing, the copy
+    as :func:`pack_convolutions` makes it.
     """
     size = check_map_size(map_size)
     packed = copy.deepcopy(block)
