@@ -7,7 +7,7 @@ small CPU model uses the same classes.
 from __future__ import annotations
 
 import copy
-from typing import NamedTuple, Optional, Sequence, Tuple
+from typing import Dict, NamedTuple, Optional, Sequence, Tuple
 
 import torch
 import torch.nn.functional as F
@@ -225,7 +225,9 @@ class PackedSepConvGRU(SepConvGRU):
     its input on the (B, h, w) ``map_size``; :meth:`prepare` then only runs the two context
     convolutions per pass, where :class:`SepConvGRU` splits, stacks and packs the weights for every
     image (9.4 ms per 256x832 call with its context convolutions at 412 GFLOP/s, AMD EPYC Zen 5;
-    benchmarks/README.md). The six convolutions stay (the state-dict layout); :meth:`step` is
+    benchmarks/README.md). The six convolutions stay and are the whole state dict; the packed
+    copies are derived from them, not registered, and made again after ``load_state_dict``
+    (as :class:`~raft_msf.model.packed.PackedConv2d` repacks). :meth:`step` is
     :class:`SepConvGRU`'s on the prepared passes.
 
     Args:
@@ -239,13 +241,18 @@ class PackedSepConvGRU(SepConvGRU):
         if type(gru) is not SepConvGRU or gru.context_dim == 0 or size is None:
             raise ValueError("PackedSepConvGRU needs a SepConvGRU with context_dim > 0 and a map_size (B, h, w), got "
                              f"{type(gru).__name__} with context_dim {getattr(gru, 'context_dim', None)}, {map_size!r}")
-        self.hidden_dim, self.context_dim = gru.hidden_dim, gru.context_dim
+        self.hidden_dim, self.context_dim, self.map_size = gru.hidden_dim, gru.context_dim, size
         for name in ("convz1", "convr1", "convq1", "convz2", "convr2", "convq2"):
             setattr(self, name, copy.deepcopy(getattr(gru, name)))
-        self.passes = nn.ModuleList([self._pack_pass(self.convz1, self.convr1, self.convq1, size),
-                                     self._pack_pass(self.convz2, self.convr2, self.convq2, size)])
+        self._pack_passes()
+        self.register_load_state_dict_post_hook(_repack_gru_passes)
 
-    def _pack_pass(self, convz: nn.Module, convr: nn.Module, convq: nn.Module, size) -> nn.ModuleDict:
+    def _pack_passes(self) -> None:
+        # a plain tuple, not sub-modules: derived copies, outside the state dict
+        self.passes = (self._pack_pass(self.convz1, self.convr1, self.convq1, self.map_size),
+                       self._pack_pass(self.convz2, self.convr2, self.convq2, self.map_size))
+
+    def _pack_pass(self, convz: nn.Module, convr: nn.Module, convq: nn.Module, size) -> Dict[str, PackedConv2d]:
         with torch.no_grad():
             w_zr, c_zr = self._split(torch.cat([convz.weight, convr.weight]))
             w_q, c_q = self._split(convq.weight)
@@ -259,7 +266,7 @@ class PackedSepConvGRU(SepConvGRU):
                 if bias is not None:
                     conv.bias.copy_(bias)
                 packed[name] = PackedConv2d(conv, input_size=(size[0], weight.shape[1], size[1], size[2]))
-        return nn.ModuleDict(packed)
+        return packed
 
     def prepare(self, context: Tensor) -> GRUContext:
         if context.dim() != 4 or context.shape[1] != self.context_dim:
@@ -267,6 +274,11 @@ class PackedSepConvGRU(SepConvGRU):
         context = context.contiguous(memory_format=torch.channels_last)
         return GRUContext(*(GRUPass(p["zr"].packed_weight, p["context_zr"](context), p["q"].packed_weight,
                                     p["context_q"](context)) for p in self.passes))
+
+
+def _repack_gru_passes(gru: PackedSepConvGRU, incompatible_keys) -> None:
+    """load_state_dict post-hook (module level, so a snapshot pickles): the passes follow the loaded convolutions."""
+    gru._pack_passes()
 
 
 class UpdateHead(nn.Sequential):

@@ -414,7 +414,14 @@ def test_a_gru_packed_for_a_map_size_prepares_the_same_passes_once():
     for copied in (copy.deepcopy(sized), torch.load(_saved(sized), weights_only=False)):
         with torch.no_grad():
             assert torch.equal(copied.step(h, motion, copied.prepare(context)), step)
-    assert sized.state_dict().keys() >= gru.state_dict().keys()  # the six convolutions stay
+    assert sized.state_dict().keys() == gru.state_dict().keys()  # the six convolutions, nothing derived
+    other = _gru()
+    with torch.no_grad():
+        for p in other.parameters():
+            p.mul_(-0.5)
+        sized.load_state_dict(other.state_dict())  # the prepared passes follow the loaded weights
+        torch.testing.assert_close(sized.step(h, motion, sized.prepare(context)),
+                                   other.step(h, motion, other.prepare(context)), rtol=1e-5, atol=1e-5)
 
 
 def _saved(module):

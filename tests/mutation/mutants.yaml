@@ -507,6 +507,12 @@ mutants:
     replacement: "\"context_zr\": (c_zr, torch.zeros_like(torch.cat([convz.bias, convr.bias]))),"
     tests: [tests/model/test_packed.py]
     note: the sized GRU's z/r gates lose their biases
+  - id: packed_gru_passes_stale_after_load
+    file: raft_msf/model/update.py
+    original: "    gru._pack_passes()\n"
+    replacement: "    pass\n"
+    tests: [tests/model/test_packed.py]
+    note: load_state_dict updates the sized GRU's convolutions but not the passes derived from them
   - id: sized_update_block_keeps_the_per_image_gru
     file: raft_msf/model/update.py
     original: "        packed.gru = PackedSepConvGRU(gru, size)\n"
