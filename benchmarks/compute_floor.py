@@ -20,11 +20,16 @@ the same run. Two floors, both float32 and with torch's threads:
 Elementwise work (activations, the lookups, the warps, the upsampling) is not counted: it is
 bandwidth-bound, and benchmarks/bandwidth.py floors the lookups. :func:`time_split` says where a
 path's time above the floors goes: one profiled call, its operators' own time by kind.
+:func:`conv_in_call` splits the convolutions' share of it without the profiler (whose attribution
+to single operators was off by up to 20 % on the AMD EPYC Zen 5 host): every convolution of a call
+timed by the wall clock in the call, and the same call (its own arguments: packed weights,
+post-ops) replayed alone; the difference is what the call's cache state costs them.
 """
 
 from __future__ import annotations
 
 import collections
+import statistics
 import time
 from typing import Callable, Dict, List, NamedTuple, Tuple
 
@@ -113,6 +118,99 @@ class _RecordConvolutions(TorchDispatchMode):
             self.calls.append(Conv(tuple(x.shape), tuple(weight.shape), bias is not None, tuple(stride),
                                    tuple(padding), tuple(dilation), groups))
         return func(*args, **(kwargs or {}))
+
+
+#: The operators :func:`conv_in_call` times (schema names, every overload): aten's convolution and
+#: the oneDNN convolution with post-ops that a frozen snapshot (raft_msf.model.optimize) calls.
+CONV_OP_NAMES = ("aten::convolution", "mkldnn::_convolution_pointwise")
+
+
+def _signature(func, args, kwargs) -> Tuple:
+    """A convolution call's operator and arguments, tensors by shape (what its time depends on)."""
+    def key(a):
+        if isinstance(a, torch.Tensor):
+            return ("tensor", tuple(a.shape))
+        return tuple(map(key, a)) if isinstance(a, (list, tuple)) else a
+    return (str(func),) + tuple(key(a) for a in args) + tuple(sorted((k, key(v)) for k, v in kwargs.items()))
+
+
+class _TimeConvolutions(TorchDispatchMode):
+    """The wall-clock seconds of every :data:`CONV_OP_NAMES` call run while active, by signature,
+    the first call's arguments and output shape of each signature, and their FLOPs."""
+
+    def __init__(self):
+        super().__init__()
+        self.seconds: Dict[Tuple, List[float]] = collections.defaultdict(list)
+        self.first: Dict[Tuple, Tuple] = {}
+        self.flops: Dict[Tuple, float] = {}
+        self.weight_shape: Dict[Tuple, Tuple[int, ...]] = {}
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        kwargs = kwargs or {}
+        if func._schema.name.rstrip("_") not in CONV_OP_NAMES:  # the in-place variants too, to refuse them
+            return func(*args, **kwargs)
+        if func._schema.is_mutable:  # a replay would write into the call's tensors again
+            raise NotImplementedError(f"conv_in_call times out-of-place convolutions only, got {func}")
+        t0 = time.perf_counter()
+        out = func(*args, **kwargs)
+        seconds = time.perf_counter() - t0
+        sig = _signature(func, args, kwargs)
+        self.seconds[sig].append(seconds)
+        if sig not in self.first:
+            if func._schema.name == "aten::convolution" and args[6]:
+                raise NotImplementedError("conv_in_call times plain convolutions only, got a transposed one")
+            weight = args[2] if func._overloadname == "binary" else args[1]
+            self.first[sig] = (func, args, kwargs)
+            self.flops[sig] = 2.0 * out.numel() * weight.shape[1] * weight.shape[2] * weight.shape[3]
+            self.weight_shape[sig] = tuple(weight.shape)
+        return out
+
+
+def conv_in_call(call: Callable[[], object], calls: int = 3, reps: int = REPS) -> Dict[str, object]:
+    """The convolutions of ``call()`` in the call and replayed alone, by the wall clock.
+
+    ``calls`` calls (after one warm-up) run with every convolution timed (:data:`CONV_OP_NAMES`), and
+    ``calls`` more without, for the call's own time (``wall_s``, median). Each signature's first call
+    (the same tensors: input, packed weight, post-op operands) is then replayed ``reps`` times in a
+    row. Per call: ``in_call_s`` is the sum over signatures of the median in-call time times its
+    calls, ``alone_s`` the same with the median replayed time; ``rest_s`` = ``wall_s`` -
+    ``in_call_s`` (everything but the convolutions). ``by_signature`` lists them by ``loss_s``
+    (in the call minus alone), largest first. Out-of-place convolutions only (a replay must not
+    write into the call's tensors); calls run under ``torch.no_grad``.
+    """
+    if calls < 1 or reps < 1:
+        raise ValueError(f"calls and reps must be >= 1, got {calls} and {reps}")
+    timer = _TimeConvolutions()
+    with torch.no_grad():
+        call()
+        with timer:
+            for _ in range(calls):
+                call()
+        walls = []
+        for _ in range(calls):
+            t0 = time.perf_counter()
+            call()
+            walls.append(time.perf_counter() - t0)
+        rows = []
+        for sig, (func, args, kwargs) in timer.first.items():
+            func(*args, **kwargs)
+            alone = []
+            for _ in range(reps):
+                t0 = time.perf_counter()
+                func(*args, **kwargs)
+                alone.append(time.perf_counter() - t0)
+            n = len(timer.seconds[sig]) / calls
+            in_call, by_itself = statistics.median(timer.seconds[sig]), statistics.median(alone)
+            rows.append({"op": sig[0], "input_shape": list(sig[1][1]), "weight_shape": list(timer.weight_shape[sig]),
+                         "calls": n, "flops": timer.flops[sig] * n,
+                         "in_call_s": in_call * n, "alone_s": by_itself * n, "loss_s": (in_call - by_itself) * n,
+                         "signature": repr(sig[1:])})
+    rows.sort(key=lambda r: r["loss_s"], reverse=True)
+    in_call_s = sum(r["in_call_s"] for r in rows)
+    wall = statistics.median(walls)
+    return {"conv_calls": sum(r["calls"] for r in rows), "conv_flops": sum(r["flops"] for r in rows),
+            "in_call_s": in_call_s, "alone_s": sum(r["alone_s"] for r in rows), "wall_s": wall,
+            "rest_s": wall - in_call_s, "calls": calls, "reps": reps, "by_signature": rows}
 
 
 def conv_probe() -> "Conv":

@@ -54,8 +54,15 @@ Method:
     2048^2 sgemm, a 128->128 3x3 convolution over a 128x416 map and the model's convolutions' own
     average rate, the ``layers`` floor the model's convolutions each timed alone at its own shape
     plus the matmuls at the peak rate. With ``snapshot_final`` among the paths, one profiled call of
-    it is split by operator kind (``split``: where the time above the floor goes). Each path
-    is reported as a share of both (floor / median time) under ``floors`` in the JSON.
+    it is split by operator kind (``split``: where the time above the floor goes), and its
+    convolutions are timed in the call and each replayed alone by the wall clock
+    (``split.conv_in_call``, compute_floor.conv_in_call), which splits its time above the peak
+    floor into the convolutions' shapes, the call's cache state and the rest (:func:`above_floor`).
+    Each path is reported as a share of both (floor / median time) under ``floors`` in the JSON.
+  * Targets (issue 29, ``targets`` in the JSON; interleaved runs at :data:`TARGET_SIZES`): ``snapshot_final`` at
+    >= :data:`TARGET_SHARE_OF_PEAK_FLOOR` of the peak floor (the median of its per-round shares
+    against the probe timed in each round) and >= :data:`TARGET_VS_OPENVINO` times OpenVINO; each
+    printed as met or not with the distance to its line.
   * Before timing, the kernel and bf16 cases run one release-formulation call in the same
     process and record the final full-resolution flow's mean end-point difference to it
     (``check_vs_release``); the kernel path must agree to float tolerance or the case fails.
@@ -113,6 +120,12 @@ ONNX_PATHS = ("onnxruntime", "openvino")
 ONNX_BASELINE = "final"
 #: Repetitions of the convolution probe in each interleaved round (the best counts; ~10 ms each).
 PROBE_REPS_PER_ROUND = 3
+#: Issue 29's targets for what predict() runs (snapshot_final), float32: its share of the peak floor
+#: and its speed against the release's ONNX export in OpenVINO.
+TARGET_SHARE_OF_PEAK_FLOOR = 0.90
+TARGET_VS_OPENVINO = 1.25
+#: The image sizes issue 29 sets them for (H, W).
+TARGET_SIZES = ((256, 832), (376, 1248))
 
 
 def _rss_mib() -> float:
@@ -407,9 +420,46 @@ def _floor_case(args: Dict, queue) -> None:
         from raft_msf.model import optimize
 
         snapshot = optimize(model, image_size=(h, w))
-        split = compute_floor.time_split(lambda: snapshot(img1, img2, K, iters=args["iters"], final_only=True),
-                                         floors["raft_msf_final"]["flops"]["by_op"].get("convolution", 0.0))
+        def predict_call():
+            return snapshot(img1, img2, K, iters=args["iters"], final_only=True)
+
+        split = compute_floor.time_split(predict_call, floors["raft_msf_final"]["flops"]["by_op"].get("convolution", 0.0))
+        split["conv_in_call"] = compute_floor.conv_in_call(predict_call)
     queue.put({"size": [h, w], "threads": torch.get_num_threads(), "floors": floors, "split": split})
+
+
+def above_floor(floor: Dict, convs: Dict) -> Dict[str, float]:
+    """Where a snapshot call's time above the peak floor goes, in seconds (the terms add up to ``above_s``).
+
+    ``floor``: compute_floor.model_floor of the formulation (its counted FLOPs and peak rate);
+    ``convs``: compute_floor.conv_in_call of the snapshot call. ``conv_shapes_s``: the snapshot's
+    convolutions replayed alone over their counted FLOPs at the peak rate (their shapes' rates, the
+    FLOPs the snapshot adds, such as padded output channels, and oneDNN's fixed cost per call);
+    ``conv_cache_s``: the same convolutions in the call over alone (the call's cache state);
+    ``rest_s``: the rest of the call over the matrix products at the peak rate (the correlation
+    volume is a matrix product; the lookups, norms, concatenations, elementwise work, Python and
+    dispatch are not counted and all land here).
+    """
+    peak = floor["rates"]["peak_flop_per_s"]
+    counted = floor["flops"]["total"]
+    conv_counted = floor["flops"]["by_op"].get("convolution", 0.0)
+    terms = {"conv_shapes_s": convs["alone_s"] - conv_counted / peak,
+             "conv_cache_s": convs["in_call_s"] - convs["alone_s"],
+             "rest_s": convs["rest_s"] - (counted - conv_counted) / peak}
+    return {**terms, "above_s": convs["wall_s"] - counted / peak}
+
+
+def _print_above_floor(tag: str, floor: Dict, convs: Dict) -> None:
+    terms = above_floor(floor, convs)
+    top = ", ".join(f"{r['weight_shape'][1]}->{r['weight_shape'][0]} {r['weight_shape'][2]}x{r['weight_shape'][3]} "
+                    f"at {r['input_shape'][2]}x{r['input_shape'][3]} {r['loss_s'] * 1e3:+.1f} ms"
+                    for r in convs["by_signature"][:3])
+    print(f"{tag} snapshot_final above the peak floor ({floor['peak_floor_s']:.3f} s), by the wall clock: "
+          f"{convs['wall_s']:.3f} s a call (median of {convs['calls']}), {terms['above_s'] * 1e3:+.0f} ms = its "
+          f"{convs['conv_calls']:.0f} convolutions replayed alone, over their counted FLOPs at the peak rate "
+          f"{terms['conv_shapes_s'] * 1e3:+.0f} ms ({convs['alone_s']:.3f} s) + the same in the call "
+          f"{terms['conv_cache_s'] * 1e3:+.0f} ms ({convs['in_call_s']:.3f} s; most: {top}) + the rest of the call "
+          f"over the matrix products' floor {terms['rest_s'] * 1e3:+.0f} ms ({convs['rest_s']:.3f} s)", flush=True)
 
 
 def _floor_report(size, paths: List[str], median_s: Dict[str, float], args,
@@ -443,6 +493,7 @@ def _floor_report(size, paths: List[str], median_s: Dict[str, float], args,
               f"elementwise {split['elementwise_s']:.3f}, "
               f"other operators {split['other_operators_s']:.3f}, outside the operators (Python, dispatch, "
               f"profiler) {split['outside_operators_s']:.3f} s", flush=True)
+        _print_above_floor(tag, floor["floors"]["raft_msf_final"], split["conv_in_call"])
     floor["share"] = {}
     for path in paths:
         if path in median_s:
@@ -652,11 +703,44 @@ def _main_interleaved(args, sizes) -> int:
                   f"{r['median_s']['snapshot_final']:.3f} s vs {r['median_s'][path]:.3f} s)", flush=True)
     floors = [] if args.no_floor else [_floor_report(r["size"], list(args.paths), r["median_s"], args, r)
                                        for r in results]
+    targets = _targets(results, floors)
     report = {"benchmark": "model_runtime", "mode": "interleaved", "config": args.config, "quick": args.quick,
               "malloc": args.malloc,
-              "metadata": _metadata(), "results": results, "ratios": ratios, "floors": floors}
+              "metadata": _metadata(), "results": results, "ratios": ratios, "floors": floors, "targets": targets}
     _write_report(args.out, report)
     return 0
+
+
+def _targets(results: List[Dict], floors: List[Dict]) -> List[Dict]:
+    """Issue 29's targets for snapshot_final where the run measured them, printed; the JSON entries."""
+    targets = []
+    for r in results:
+        if tuple(r["size"]) not in TARGET_SIZES:
+            continue
+        tag = f"{r['size'][0]}x{r['size'][1]}"
+        vs = (r.get("snapshot_final_vs_onnx") or {}).get("openvino")
+        if vs:
+            need = r["median_s"]["openvino"] / TARGET_VS_OPENVINO
+            targets.append({"size": r["size"], "target": "vs_openvino", "line": TARGET_VS_OPENVINO,
+                            "value": vs["speedup"], "met": vs["speedup"] >= TARGET_VS_OPENVINO,
+                            "line_s": need, "median_s": r["median_s"]["snapshot_final"]})
+        floor = next((f for f in floors if list(f["size"]) == list(r["size"])), None)
+        share = ((floor or {}).get("share") or {}).get("snapshot_final", {}).get("share_of_round_probe_floor")
+        if share is not None:
+            need = r["median_s"]["snapshot_final"] * share / TARGET_SHARE_OF_PEAK_FLOOR
+            targets.append({"size": r["size"], "target": "share_of_peak_floor", "line": TARGET_SHARE_OF_PEAK_FLOOR,
+                            "value": share, "met": share >= TARGET_SHARE_OF_PEAK_FLOOR,
+                            "line_s": need, "median_s": r["median_s"]["snapshot_final"]})
+        for t in targets:
+            if t["size"] != r["size"]:
+                continue
+            what = (f">= {t['line']:.2f}x OpenVINO: {t['value']:.2f}x" if t["target"] == "vs_openvino" else
+                    f">= {t['line']:.0%} of the peak floor (per-round probe): {t['value']:.1%}")
+            gap = (t["median_s"] - t["line_s"]) * 1e3
+            print(f"{tag} target snapshot_final {what}, {'met' if t['met'] else 'NOT met'} (its median "
+                  f"{t['median_s']:.3f} s is {abs(gap):.0f} ms {'over' if gap > 0 else 'under'} the target's "
+                  f"line {t['line_s']:.3f} s)", flush=True)
+    return targets
 
 
 def _write_report(out: Path, report: Dict) -> None:

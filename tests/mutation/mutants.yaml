@@ -555,3 +555,40 @@ mutants:
     replacement: "return gates, x * torch.cat([gates[:, hidden:], gates[:, :x.shape[1] - hidden]], dim=1)"
     tests: [tests/ops/test_gru_gates.py]
     note: the reference multiplies the motion channels too
+  # ---- benchmarks: the floor's split and issue 29's targets (session 35) --------------------
+  - id: conv_in_call_calls_not_per_call
+    file: benchmarks/compute_floor.py
+    original: "n = len(timer.seconds[sig]) / calls"
+    replacement: "n = len(timer.seconds[sig])"
+    tests: [tests/ops/test_benchmark_floors.py]
+    note: conv_in_call counts every timed run's convolutions as one call's
+  - id: conv_in_call_rest_is_the_wall
+    file: benchmarks/compute_floor.py
+    original: '"rest_s": wall - in_call_s,'
+    replacement: '"rest_s": wall,'
+    tests: [tests/ops/test_benchmark_floors.py]
+    note: the rest of the call keeps the convolutions' time
+  - id: conv_in_call_misses_in_place_convolutions
+    file: benchmarks/compute_floor.py
+    original: 'if func._schema.name.rstrip("_") not in CONV_OP_NAMES:'
+    replacement: "if func._schema.name not in CONV_OP_NAMES:"
+    tests: [tests/ops/test_benchmark_floors.py]
+    note: an in-place convolution passes untimed (missing from the convolutions' total) instead of being refused
+  - id: above_floor_cache_term_not_a_difference
+    file: benchmarks/model_runtime.py
+    original: '"conv_cache_s": convs["in_call_s"] - convs["alone_s"],'
+    replacement: '"conv_cache_s": convs["in_call_s"],'
+    tests: [tests/ops/test_benchmark_floors.py]
+    note: the cache-state term counts the convolutions' whole time
+  - id: target_share_strict
+    file: benchmarks/model_runtime.py
+    original: '"value": share, "met": share >= TARGET_SHARE_OF_PEAK_FLOOR,'
+    replacement: '"value": share, "met": share > TARGET_SHARE_OF_PEAK_FLOOR,'
+    tests: [tests/ops/test_benchmark_floors.py]
+    note: a share exactly at the 90 % line reads as not met
+  - id: targets_at_every_size
+    file: benchmarks/model_runtime.py
+    original: 'if tuple(r["size"]) not in TARGET_SIZES:'
+    replacement: "if False:"
+    tests: [tests/ops/test_benchmark_floors.py]
+    note: the targets are judged at sizes the issue does not set them for (the quick size)

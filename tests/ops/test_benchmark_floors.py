@@ -226,3 +226,111 @@ def test_time_split_sums_the_call_by_operator_kind():
     assert split["convolutions_s"] > 0 and split["copies and concatenation_s"] > 0 and split["elementwise_s"] > 0
     assert split["other_operators_s"] >= 0 and split["correlation_s"] == 0 and split["norms_s"] == 0
     assert split["conv_flop_per_s"] == pytest.approx(counter.get_total_flops() / split["convolutions_s"], rel=1e-2)
+
+
+def _two_conv_call():
+    """aten convolutions (one module called twice) and, where oneDNN's op works, its binary-add variant."""
+    from raft_msf.model.packed import packing_available
+
+    torch.manual_seed(0)
+    shared = torch.nn.Conv2d(4, 4, 3, padding=1)
+    first = torch.nn.Conv2d(3, 4, (1, 5), padding=(0, 2))
+    x = torch.randn(1, 3, 12, 20)
+    onednn = packing_available()
+    w = torch.randn(6, 4, 3, 3)
+
+    def call():
+        y = shared(torch.relu(shared(first(x))))
+        if onednn:
+            y = torch.ops.mkldnn._convolution_pointwise(y, torch.ones(1, 6, 12, 20), w, None, [1, 1], [1, 1], [1, 1],
+                                                        1, "add", None, None, [], None)
+        return y
+
+    return call, onednn
+
+
+def test_conv_in_call_times_every_convolution_and_adds_up():
+    """Every convolution (aten's and oneDNN's binary-add op) is timed once per run, its FLOPs are the
+    flop counter's, the signatures are sorted by their loss and the call's time is convolutions + rest."""
+    call, onednn = _two_conv_call()
+    with torch.no_grad(), FlopCounterMode(display=False) as counter:
+        want = call()
+    r = compute_floor.conv_in_call(call, calls=2, reps=2)
+    assert r["conv_calls"] == 3 + onednn and r["calls"] == 2 and r["reps"] == 2
+    aten_flops = counter.get_total_flops()  # the flop counter does not count oneDNN's op
+    extra = 2.0 * 6 * 12 * 20 * 4 * 9 if onednn else 0.0
+    assert r["conv_flops"] == pytest.approx(aten_flops + extra)
+    rows = r["by_signature"]
+    assert sorted(row["calls"] for row in rows) == [1.0] * (1 + onednn) + [2.0]
+    assert [row["loss_s"] for row in rows] == sorted((row["loss_s"] for row in rows), reverse=True)
+    for row in rows:
+        assert row["in_call_s"] > 0 and row["alone_s"] > 0
+        assert row["loss_s"] == pytest.approx(row["in_call_s"] - row["alone_s"])
+    shared_row = next(row for row in rows if row["calls"] == 2.0)
+    assert shared_row["weight_shape"] == [4, 4, 3, 3] and shared_row["input_shape"] == [1, 4, 12, 20]
+    assert r["in_call_s"] == pytest.approx(sum(row["in_call_s"] for row in rows))
+    assert r["alone_s"] == pytest.approx(sum(row["alone_s"] for row in rows))
+    assert r["rest_s"] == pytest.approx(r["wall_s"] - r["in_call_s"])
+    with torch.no_grad():
+        assert torch.equal(call(), want)  # replays wrote into nothing the call reads
+
+
+def test_conv_in_call_refuses_in_place_convolutions_and_bad_counts():
+    from raft_msf.model.packed import packing_available
+
+    with pytest.raises(ValueError, match="calls and reps"):
+        compute_floor.conv_in_call(lambda: None, calls=0)
+    with pytest.raises(ValueError, match="calls and reps"):
+        compute_floor.conv_in_call(lambda: None, reps=0)
+    if not packing_available():
+        pytest.skip("oneDNN's convolution op does not run on this build")
+    x, w = torch.randn(1, 4, 6, 6), torch.randn(4, 4, 3, 3)
+
+    def in_place():
+        other = torch.zeros(1, 4, 6, 6)
+        torch.ops.mkldnn._convolution_pointwise_(other, x, w, None, [1, 1], [1, 1], [1, 1], 1, "add", None, None, [],
+                                                 None)
+
+    with pytest.raises(NotImplementedError, match="out-of-place"):
+        compute_floor.conv_in_call(in_place, calls=1, reps=1)
+
+
+import model_runtime  # noqa: E402
+
+
+def _floor_entry(total=100e9, conv=90e9, peak=500e9):
+    return {"flops": {"total": total, "by_op": {"convolution": conv, "bmm": total - conv}},
+            "rates": {"peak_flop_per_s": peak}, "peak_floor_s": total / peak}
+
+
+def test_above_floor_terms_add_up_to_the_time_above_the_peak_floor():
+    floor = _floor_entry()
+    convs = {"alone_s": 0.19, "in_call_s": 0.2, "rest_s": 0.05, "wall_s": 0.25}
+    t = model_runtime.above_floor(floor, convs)
+    assert t["conv_shapes_s"] == pytest.approx(0.19 - 90e9 / 500e9)
+    assert t["conv_cache_s"] == pytest.approx(0.01)
+    assert t["rest_s"] == pytest.approx(0.05 - 10e9 / 500e9)
+    assert t["above_s"] == pytest.approx(0.25 - 0.2)
+    assert t["conv_shapes_s"] + t["conv_cache_s"] + t["rest_s"] == pytest.approx(t["above_s"])
+
+
+def test_targets_say_met_or_not_with_the_distance_to_the_line(capsys):
+    sizes = [[256, 832], [376, 1248], [128, 256]]
+    results = [{"size": s, "median_s": {"snapshot_final": 0.5, "openvino": 0.7},
+                "snapshot_final_vs_onnx": {"openvino": {"speedup": v}}}
+               for s, v in zip(sizes, [1.4, 1.2, 1.4])]
+    floors = [{"size": s, "share": {"snapshot_final": {"share_of_round_probe_floor": v}}}
+              for s, v in zip(sizes, [0.9, 0.87, 0.95])]
+    targets = model_runtime._targets(results, floors)
+    assert all(t["size"] != [128, 256] for t in targets)  # only the sizes the issue sets them for
+    got = {(tuple(t["size"]), t["target"]): t for t in targets}
+    assert len(got) == 4
+    assert got[(256, 832), "vs_openvino"]["met"] and not got[(376, 1248), "vs_openvino"]["met"]
+    assert got[(256, 832), "share_of_peak_floor"]["met"] and not got[(376, 1248), "share_of_peak_floor"]["met"]
+    assert got[(376, 1248), "vs_openvino"]["line_s"] == pytest.approx(0.7 / 1.25)
+    assert got[(376, 1248), "share_of_peak_floor"]["line_s"] == pytest.approx(0.5 * 0.87 / 0.9)
+    out = capsys.readouterr().out
+    assert "376x1248 target snapshot_final >= 90% of the peak floor (per-round probe): 87.0%, NOT met" in out
+    assert "17 ms over the target's line 0.483 s" in out
+    assert "256x832 target snapshot_final >= 1.25x OpenVINO: 1.40x, met" in out
+    assert model_runtime._targets([{"size": [256, 832], "median_s": {"snapshot_final": 0.5}}], []) == []
