@@ -169,42 +169,44 @@ class _TimeConvolutions(TorchDispatchMode):
 def conv_in_call(call: Callable[[], object], calls: int = 3, reps: int = REPS) -> Dict[str, object]:
     """The convolutions of ``call()`` in the call and replayed alone, by the wall clock.
 
-    ``calls`` calls (after one warm-up) run with every convolution timed (:data:`CONV_OP_NAMES`), and
-    ``calls`` more without, for the call's own time (``wall_s``, median). Each signature's first call
-    (the same tensors: input, packed weight, post-op operands) is then replayed ``reps`` times in a
-    row. Per call: ``in_call_s`` is the sum over signatures of the median in-call time times its
-    calls, ``alone_s`` the same with the median replayed time; ``rest_s`` = ``wall_s`` -
-    ``in_call_s`` (everything but the convolutions). ``by_signature`` lists them by ``loss_s``
-    (in the call minus alone), largest first. Out-of-place convolutions only (a replay must not
-    write into the call's tensors); calls run under ``torch.no_grad``.
+    After one warm-up call, ``calls`` rounds, each of: one call with every convolution timed
+    (:data:`CONV_OP_NAMES`), one call without (for the call's own time, ``wall_s``), and every
+    signature's first call (the same tensors: input, packed weight, post-op operands) replayed
+    ``reps`` times in a row after one untimed replay. The rounds interleave the three, so that a
+    host whose speed drifts shifts them alike. Per call: ``in_call_s`` is the sum over signatures of
+    the median in-call time times its calls, ``alone_s`` the same with the median replayed time;
+    ``rest_s`` = ``wall_s`` (median) - ``in_call_s`` (everything but the convolutions).
+    ``by_signature`` lists them by ``loss_s`` (in the call minus alone), largest first.
+    Out-of-place convolutions only (a replay must not write into the call's tensors); calls run
+    under ``torch.no_grad``.
     """
     if calls < 1 or reps < 1:
         raise ValueError(f"calls and reps must be >= 1, got {calls} and {reps}")
     timer = _TimeConvolutions()
+    walls: List[float] = []
+    alone: Dict[Tuple, List[float]] = collections.defaultdict(list)
     with torch.no_grad():
         call()
-        with timer:
-            for _ in range(calls):
-                call()
-        walls = []
         for _ in range(calls):
+            with timer:
+                call()
             t0 = time.perf_counter()
             call()
             walls.append(time.perf_counter() - t0)
-        rows = []
-        for sig, (func, args, kwargs) in timer.first.items():
-            func(*args, **kwargs)
-            alone = []
-            for _ in range(reps):
-                t0 = time.perf_counter()
+            for sig, (func, args, kwargs) in timer.first.items():
                 func(*args, **kwargs)
-                alone.append(time.perf_counter() - t0)
-            n = len(timer.seconds[sig]) / calls
-            in_call, by_itself = statistics.median(timer.seconds[sig]), statistics.median(alone)
-            rows.append({"op": sig[0], "input_shape": list(sig[1][1]), "weight_shape": list(timer.weight_shape[sig]),
-                         "calls": n, "flops": timer.flops[sig] * n,
-                         "in_call_s": in_call * n, "alone_s": by_itself * n, "loss_s": (in_call - by_itself) * n,
-                         "signature": repr(sig[1:])})
+                for _ in range(reps):
+                    t0 = time.perf_counter()
+                    func(*args, **kwargs)
+                    alone[sig].append(time.perf_counter() - t0)
+    rows = []
+    for sig in timer.first:
+        n = len(timer.seconds[sig]) / calls
+        in_call, by_itself = statistics.median(timer.seconds[sig]), statistics.median(alone[sig])
+        rows.append({"op": sig[0], "input_shape": list(sig[1][1]), "weight_shape": list(timer.weight_shape[sig]),
+                     "calls": n, "flops": timer.flops[sig] * n,
+                     "in_call_s": in_call * n, "alone_s": by_itself * n, "loss_s": (in_call - by_itself) * n,
+                     "signature": repr(sig[1:])})
     rows.sort(key=lambda r: r["loss_s"], reverse=True)
     in_call_s = sum(r["in_call_s"] for r in rows)
     wall = statistics.median(walls)
