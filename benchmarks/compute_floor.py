@@ -177,8 +177,9 @@ def conv_in_call(call: Callable[[], object], calls: int = 3, reps: int = REPS) -
     the median in-call time times its calls, ``alone_s`` the same with the median replayed time;
     ``rest_s`` = ``wall_s`` (median) - ``in_call_s`` (everything but the convolutions).
     ``by_signature`` lists them by ``loss_s`` (in the call minus alone), largest first.
-    Out-of-place convolutions only (a replay must not write into the call's tensors); calls run
-    under ``torch.no_grad``.
+    Out-of-place convolutions only (a replay must not write into the call's tensors); the call's
+    own in-place ops may have changed a kept input's values by the time it is replayed, which a
+    float convolution's time does not depend on. Calls run under ``torch.no_grad``.
     """
     if calls < 1 or reps < 1:
         raise ValueError(f"calls and reps must be >= 1, got {calls} and {reps}")
