@@ -420,6 +420,7 @@ def _floor_case(args: Dict, queue) -> None:
         from raft_msf.model import optimize
 
         snapshot = optimize(model, image_size=(h, w))
+
         def predict_call():
             return snapshot(img1, img2, K, iters=args["iters"], final_only=True)
 

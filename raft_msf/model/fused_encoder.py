@@ -28,7 +28,7 @@ from torch import Tensor, nn
 
 from ..ops.normalization import instance_norm_
 from .encoder import BasicEncoder, InstanceNorm2d, ResidualBlock
-from .packed import packing_available
+from .packed import packing_available, positive_ints
 
 __all__ = ["FusedEncoder"]
 
@@ -191,7 +191,7 @@ def _check_image_size(image_size: Optional[Sequence[int]]) -> Optional[Tuple[int
     """``image_size`` as (H, W), two positive ints; None stays None."""
     if image_size is None:
         return None
-    size = tuple(image_size) if isinstance(image_size, (tuple, list, torch.Size)) else None
-    if size is None or len(size) != 2 or not all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in size):
+    size = positive_ints(image_size, 2)
+    if size is None:
         raise ValueError(f"image_size must be (H, W) with positive ints, got {image_size!r}")
     return size

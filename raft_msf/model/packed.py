@@ -71,16 +71,25 @@ def packing_available() -> bool:
     return torch.backends.mkldnn.enabled and _packing_works()
 
 
+def positive_ints(value: Any, length: int) -> Optional[Tuple[int, ...]]:
+    """``value`` as a tuple of ``length`` positive ints (from a tuple, list or torch.Size; bools are
+    not ints here), else None: the shape check of the size arguments (the callers name them)."""
+    if not isinstance(value, (tuple, list, torch.Size)) or len(value) != length:
+        return None
+    if not all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in value):
+        return None
+    return tuple(value)
+
+
 def check_input_size(input_size: Optional[Sequence[int]], in_channels: int) -> Optional[List[int]]:
     """``input_size`` as a list of four positive ints (B, C_in, H, W) with C_in = ``in_channels``; None stays None."""
     if input_size is None:
         return None
-    size = list(input_size) if isinstance(input_size, (tuple, list, torch.Size)) else None
-    if (size is None or len(size) != 4 or not all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in size)
-            or size[1] != in_channels):
+    size = positive_ints(input_size, 4)
+    if size is None or size[1] != in_channels:
         raise ValueError(f"input_size must be (B, {in_channels}, H, W) with positive ints (the convolution's input), "
                          f"got {input_size!r}")
-    return size
+    return list(size)
 
 
 def pack_weight(weight: Tensor, padding: List[int], input_size: Optional[Sequence[int]] = None) -> Tensor:
@@ -260,8 +269,8 @@ def check_map_size(map_size: Optional[Sequence[int]]) -> Optional[Tuple[int, int
     """``map_size`` as (B, H, W), three positive ints; None stays None."""
     if map_size is None:
         return None
-    size = tuple(map_size) if isinstance(map_size, (tuple, list, torch.Size)) else None
-    if size is None or len(size) != 3 or not all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in size):
+    size = positive_ints(map_size, 3)
+    if size is None:
         raise ValueError(f"map_size must be (B, H, W) with positive ints, got {map_size!r}")
     return size
 

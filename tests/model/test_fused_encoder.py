@@ -82,15 +82,20 @@ def test_it_copies_the_weights_and_holds_nothing_to_hook():
     assert "norms=instance" in repr(fused)
 
 
-def test_copies_and_pickles():
-    fused = FusedEncoder(encoder("instance"))
-    x = images(1)
+def _copies(fused):
+    """A deep copy of ``fused`` and one through torch.save / torch.load."""
     buf = io.BytesIO()
     torch.save(fused, buf)
     buf.seek(0)
+    return copy.deepcopy(fused), torch.load(buf, weights_only=False)
+
+
+def test_copies_and_pickles():
+    fused = FusedEncoder(encoder("instance"))
+    x = images(1)
     with torch.no_grad():
         want = fused(x)
-        for other in (copy.deepcopy(fused), torch.load(buf, weights_only=False)):
+        for other in _copies(fused):
             assert torch.equal(other(x), want)
 
 
@@ -132,12 +137,9 @@ def test_an_image_size_packs_every_weight_with_the_bits_of_the_dense_ones(capfd,
 def test_an_image_size_survives_copies_pickles_and_load_state_dict():
     fused = FusedEncoder(encoder("instance"), image_size=[24, 40])
     x = images(1)
-    buf = io.BytesIO()
-    torch.save(fused, buf)
-    buf.seek(0)
     with torch.no_grad():
         want = fused(x)
-        for other in (copy.deepcopy(fused), torch.load(buf, weights_only=False)):
+        for other in _copies(fused):
             assert other.image_size == (24, 40) and other._packed.keys() == fused._packed.keys()
             assert torch.equal(other(x), want)
         changed = FusedEncoder(encoder("instance", seed=1), image_size=(24, 40))
